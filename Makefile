@@ -1,0 +1,14 @@
+# The two commands of the README.
+.PHONY: demo test test-fast bench
+
+demo:        ## set up and run the main job: a turntable scan of the bunny on the virtual rig
+	bash scripts/demo.sh
+
+test:        ## set up and run every test (fast and slow), as CI does
+	bash scripts/test.sh
+
+test-fast:   ## the fast tests only
+	bash scripts/test.sh -m "not slow"
+
+bench:       ## speed of phase and unwrapping beside scikit-image and OpenCV
+	bash scripts/setup.sh && .venv/bin/python benchmarks/bench_core.py

@@ -1,0 +1,340 @@
+"""The ``fringescan`` command line: scan, process, run a graph, list nodes and protocols.
+
+Every long step shows a progress bar; errors a user can act on are printed as
+one clear line (exit status 2), never as a traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+EXIT_USAGE = 2
+
+
+class TqdmProgress:
+    """A :class:`fringescan.processing.progress.Progress` drawn with tqdm."""
+
+    def __init__(self, desc: str, disable: bool = False) -> None:
+        from tqdm import tqdm
+
+        self._bar = tqdm(total=1000, desc=desc, unit="‰", disable=disable, leave=True,
+                         bar_format="{desc}: {percentage:3.0f}%|{bar}| {elapsed}<{remaining} {postfix}")
+        self._last = 0
+
+    def update(self, fraction: float, message: str = "") -> None:
+        n = int(round(min(max(fraction, 0.0), 1.0) * 1000))
+        if n > self._last:
+            self._bar.update(n - self._last)
+            self._last = n
+        if message:
+            self._bar.set_postfix_str(message[:40], refresh=False)
+
+    def cancelled(self) -> bool:
+        return False
+
+    def close(self) -> None:
+        self.update(1.0)
+        self._bar.close()
+
+
+def _fail(msg: str) -> int:
+    print(f"fringescan: error: {msg}", file=sys.stderr)
+    return EXIT_USAGE
+
+
+# --------------------------------------------------------------------------- scan
+def cmd_scan(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from fringescan.devices.virtual import RigConfig, VirtualRig, available_meshes
+    from fringescan.processing.patterns import get_protocol
+    from fringescan.processing.session import Calibration, Session, SessionError
+
+    out = Path(args.output)
+    if args.resume:
+        session = Session.open(out)
+        dev = session.manifest.get("device", {})
+        if dev.get("kind") != "virtual-rig":
+            return _fail(f"{out} was not captured on the virtual rig; cannot resume it here")
+        obj, seed = dev["object"], int(dev["seed"])
+        config = RigConfig.from_dict(dev["config"])
+        protocol = session.protocol
+        print(f"resuming {out}: {len(session.missing_frames())} frames missing")
+    else:
+        if args.object not in available_meshes() and not Path(args.object).is_file():
+            return _fail(f"unknown object '{args.object}': use one of {available_meshes()} "
+                         "or a path to a mesh file (mm)")
+        if args.views < 1:
+            return _fail("--views must be at least 1")
+        obj, seed = args.object, args.seed
+        config = RigConfig()
+        if args.gamma is not None:
+            config.gamma = args.gamma
+        protocol = get_protocol(args.protocol)
+    rig = VirtualRig(mesh=obj, config=config, rng=seed)
+    if not args.resume:
+        calib = Calibration(rig.camera_model(), rig.projector_model(),
+                            turntable_axis_point=np.asarray(config.turntable_axis_point),
+                            turntable_axis_direction=np.asarray(config.turntable_axis_direction),
+                            source="virtual rig: true parameters")
+        angles = [i * args.step_deg for i in range(args.views)]
+        try:
+            session = Session.create(
+                out, protocol=protocol, calibration=calib, angles_deg=angles,
+                camera_bit_depth=config.camera_bits, reference=args.reference_plane,
+                device={"kind": "virtual-rig", "object": obj, "seed": seed,
+                        "config": config.to_dict()})
+        except SessionError as exc:
+            return _fail(str(exc))
+
+    views = [("view", v["index"], v["angle_deg"]) for v in session.views]
+    if "reference" in session.manifest:
+        views.append(("reference", "reference", 0.0))
+    specs = protocol.frames()
+    total = sum(1 for _, vid, _ in views for i in range(len(specs)) if not session.frame_done(vid, i))
+    bar = TqdmProgress(f"scan {out.name}", disable=args.quiet)
+    done = 0
+    t0 = time.time()
+    size = rig.projector_model().size
+    try:
+        for kind, vid, angle in views:
+            if all(session.frame_done(vid, i) for i in range(len(specs))):
+                continue
+            if kind == "reference":
+                rig_ref = VirtualRig(mesh="plane", config=config, rng=seed)
+                target = rig_ref
+            else:
+                rig.set_turntable(float(angle))
+                target = rig
+            for i, spec in enumerate(specs):
+                if session.frame_done(vid, i):
+                    continue
+                # A per-frame seed makes a resumed capture identical to an uninterrupted one.
+                target.rng = np.random.default_rng([seed, 0 if vid == "reference" else vid + 1, i])
+                image = target.render(protocol.pattern(spec, size=size))
+                session.write_frame(vid, i, image, {"exposure_ms": protocol.timing().exposure_ms})
+                done += 1
+                bar.update(done / max(total, 1), f"view {vid} frame {i + 1}/{len(specs)}")
+            session.mark_view_complete(vid)
+    except KeyboardInterrupt:
+        bar.close()
+        print(f"\ninterrupted: {done} frames written and kept; "
+              f"continue with: fringescan scan {out} --resume", file=sys.stderr)
+        return 130
+    bar.close()
+    session.save_manifest()
+    print(f"captured {done} frames in {time.time() - t0:.1f} s into {out} "
+          f"({len(session.views)} views x {len(specs)} frames, protocol '{protocol.name}')")
+    return 0
+
+
+# --------------------------------------------------------------------------- process
+def _load_graph(name_or_path: str):
+    from fringescan.plugins.graph import Graph
+    from fringescan.resources import graph_path
+
+    p = Path(name_or_path)
+    if not p.is_file():
+        p = graph_path(name_or_path if name_or_path.endswith(".json") else name_or_path + ".json")
+        if not p.is_file():
+            raise FileNotFoundError(f"no graph file or built-in graph named '{name_or_path}'")
+    return Graph.load(p), p
+
+
+def cmd_process(args: argparse.Namespace) -> int:
+    from fringescan.processing.session import Session
+
+    session = Session.open(args.session)
+    graph_name = args.graph or _default_graph_for(session)
+    views = session.view_indices if not args.views else [int(v) for v in args.views.split(",")]
+    unknown = [v for v in views if v not in session.view_indices]
+    if unknown:
+        return _fail(f"views {unknown} are not in this session (views: {session.view_indices})")
+    incomplete = {v: session.missing_frames(v) for v in views}
+    incomplete = {v: m for v, m in incomplete.items() if m}
+    if incomplete:
+        lines = [f"view {v}: {len(m)} frames missing, first {m[0].name}" for v, m in incomplete.items()]
+        return _fail("the session is incomplete, nothing was processed:\n  "
+                     + "\n  ".join(lines)
+                     + f"\nfinish the capture with: fringescan scan {args.session} --resume")
+    graph, gpath = _load_graph(graph_name)
+    src = [n for n in graph.nodes.values() if n.type_name == "source.session_view"]
+    if len(src) != 1:
+        return _fail(f"graph {gpath.name} must have exactly one 'source.session_view' node")
+    problems = graph.validate()
+    if problems:
+        return _fail(f"graph {gpath.name} is not valid:\n  " + "\n  ".join(problems))
+    t0 = time.time()
+    for v in views:
+        graph.set_param(src[0].id, "session", str(Path(args.session)))
+        graph.set_param(src[0].id, "view", int(v))
+        bar = TqdmProgress(f"process view {v}", disable=args.quiet)
+        results = graph.execute(progress=bar)
+        bar.close()
+        written = [val for outs in results.values() for key, val in outs.items()
+                   if key == "path" and val]
+        npts = [outs.get("n_points") for outs in results.values() if "n_points" in outs]
+        print(f"view {v}: " + ", ".join(str(w) for w in written)
+              + (f" ({npts[0]} points)" if npts else ""))
+    print(f"processed {len(views)} views in {time.time() - t0:.1f} s with graph {gpath.name}")
+    return 0
+
+
+def _default_graph_for(session) -> str:
+    method = session.manifest.get("protocol", {}).get("method", "phase-shift")
+    return "fft-single" if method == "fft" else "thesis-sculpture"
+
+
+# --------------------------------------------------------------------------- run
+def _parse_value(text: str):
+    import json
+
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError:
+        return text
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    graph, gpath = _load_graph(args.graph)
+    for item in args.set or []:
+        if "=" not in item or "." not in item.split("=", 1)[0]:
+            return _fail(f"--set expects NODE.PARAM=VALUE, got '{item}'")
+        key, value = item.split("=", 1)
+        node_id, param = key.split(".", 1)
+        graph.set_param(node_id, param, _parse_value(value))
+    problems = graph.validate()
+    if problems:
+        return _fail(f"graph {gpath.name} is not valid:\n  " + "\n  ".join(problems))
+    bar = TqdmProgress(f"run {gpath.name}", disable=args.quiet)
+    t0 = time.time()
+    results = graph.execute(progress=bar)
+    bar.close()
+    for node_id, outs in results.items():
+        shown = {k: v for k, v in outs.items() if isinstance(v, (str, int, float))}
+        if shown:
+            print(f"{node_id}: {shown}")
+    print(f"ran {len(results)} nodes in {time.time() - t0:.1f} s")
+    return 0
+
+
+# --------------------------------------------------------------------------- listings
+def cmd_nodes(args: argparse.Namespace) -> int:
+    from fringescan.plugins.registry import discover
+
+    reg = discover()
+    for name in sorted(reg.types()):
+        cls = reg.get(name)
+        params = ", ".join(f"{p.name}[{p.unit}]" if p.unit else p.name for p in cls.params)
+        print(f"{name} (v{cls.version}): {cls.description.splitlines()[0] if cls.description else ''}"
+              + (f"\n    params: {params}" if params else ""))
+    for ep, msg in reg.errors:
+        print(f"skipped plugin '{ep}': {msg}", file=sys.stderr)
+    return 0
+
+
+def cmd_protocols(args: argparse.Namespace) -> int:
+    from fringescan.processing.patterns import PROTOCOLS
+
+    for name, p in PROTOCOLS.items():
+        t = p.timing()
+        periods = ", ".join(f"{x:g}" for x in p.periods_px)
+        print(f"{name}: {p.n_frames} frames; {p.n_steps} steps at periods [{periods}] px, "
+              f"axis {p.axis}, {p.bit_depth}-bit projection ({t.frame_rate_fps:g} fps, "
+              f"{t.exposure_ms:g} ms per frame)")
+    return 0
+
+
+# --------------------------------------------------------------------------- parser
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(
+        prog="fringescan",
+        description="3D shape measurement by fringe projection. Lengths are in millimetres, "
+                    "angles in degrees, fringe periods in projector pixels.")
+    ap.add_argument("--version", action="version", version=_version())
+    sub = ap.add_subparsers(dest="command", metavar="COMMAND")
+
+    s = sub.add_parser("scan", help="capture a session on the virtual rig (turntable views)",
+                       description="Capture fringe images of an object on a turntable with the "
+                                   "built-in virtual rig (a pinhole camera 1280x1024 14-bit and a "
+                                   "1920x1080 projector, baseline 600 mm at about 1.1 m) into a "
+                                   "session folder.")
+    s.add_argument("output", help="session folder to create (or to resume with --resume)")
+    s.add_argument("--object", default="bunny",
+                   help="built-in mesh (bunny, plane, sphere, cylinder, step_gauge) or a mesh file "
+                        "in millimetres (default: bunny)")
+    s.add_argument("--views", type=int, default=4,
+                   help="number of turntable views (default: 4)")
+    s.add_argument("--step-deg", type=float, default=90.0,
+                   help="turntable rotation between views, degrees (default: 90; the thesis: 30)")
+    s.add_argument("--protocol", default="demo",
+                   help="pattern protocol (see `fringescan protocols`; default: demo, 4 steps at "
+                        "2048/128/16 px; the thesis's is thesis-sculpture)")
+    s.add_argument("--gamma", type=float, default=None,
+                   help="projector gamma of the virtual projector (default: 1.0, linear)")
+    s.add_argument("--reference-plane", action="store_true",
+                   help="also capture a flat reference plane (for the reference-plane method)")
+    s.add_argument("--seed", type=int, default=0, help="noise seed (default: 0)")
+    s.add_argument("--resume", action="store_true",
+                   help="continue an interrupted capture in OUTPUT (settings come from its manifest)")
+    s.add_argument("--quiet", action="store_true", help="no progress bar")
+    s.set_defaults(func=cmd_scan)
+
+    p = sub.add_parser("process", help="turn a session into per-view point clouds (PLY)",
+                       description="Run a processing graph over every view of a session and "
+                                   "write results/points.ply (x y z in mm, normals, intensity, "
+                                   "modulation) beside each view's frames.")
+    p.add_argument("session", help="session folder")
+    p.add_argument("--graph", default=None,
+                   help="built-in graph name or JSON file (default: thesis-sculpture, or "
+                        "fft-single for single-frame sessions)")
+    p.add_argument("--views", default=None, help="comma-separated view indices (default: all)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_process)
+
+    r = sub.add_parser("run", help="run any processing graph (JSON)")
+    r.add_argument("graph", help="graph JSON file or built-in graph name")
+    r.add_argument("--set", action="append", metavar="NODE.PARAM=VALUE",
+                   help="override a parameter (value as JSON, or text); repeatable")
+    r.add_argument("--quiet", action="store_true", help="no progress bar")
+    r.set_defaults(func=cmd_run)
+
+    n = sub.add_parser("nodes", help="list the registered processing nodes and their parameters")
+    n.set_defaults(func=cmd_nodes)
+    pr = sub.add_parser("protocols", help="list the built-in pattern protocols")
+    pr.set_defaults(func=cmd_protocols)
+    return ap
+
+
+def _version() -> str:
+    from fringescan import __version__
+
+    return f"fringescan {__version__}"
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of the ``fringescan`` command."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "func", None):
+        parser.print_help()
+        return EXIT_USAGE
+    from fringescan.processing.session import SessionError
+
+    try:
+        return int(args.func(args) or 0)
+    except (SessionError, FileNotFoundError, ValueError) as exc:
+        return _fail(str(exc))
+    except Exception as exc:  # graph errors name the failing node
+        from fringescan.plugins.graph import GraphError
+
+        if isinstance(exc, GraphError):
+            return _fail(str(exc))
+        raise
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,710 @@
+"""The session folder: raw frames, manifest, calibration and results on disk.
+
+This module is the only place in ``processing/`` that touches files (the
+"pipelines on disk" layer): the algorithms stay pure functions. A session is a
+folder a person can inspect with ordinary tools::
+
+    session/
+      session.json            versioned manifest (rig, protocol, every frame)
+      calibration.yml         OpenCV FileStorage (cv2.FileStorage reads it)
+      view_000/frames/0000_white.png ...   16-bit PNG frames
+      view_000/results/points.ply           results beside the raw frames
+      reference/frames/...                  optional reference-plane view
+
+Frames are written atomically (a temporary file renamed into place), so a
+capture killed half-way leaves every finished frame readable; the manifest lists
+the planned frames up front, and :meth:`Session.missing_frames` says exactly
+what is absent.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import hashlib
+import json
+import os
+import tempfile
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from fringescan.processing.camera import PinholeModel
+
+FORMAT_NAME = "fringescan-session"
+FORMAT_VERSION = 1
+MANIFEST = "session.json"
+CALIBRATION = "calibration.yml"
+FRAME_KINDS = ("fringe", "gray", "white", "black")
+
+
+class SessionError(ValueError):
+    """A session folder that is missing, malformed or incomplete."""
+
+
+def _software_version() -> str:
+    try:
+        from fringescan import __version__
+
+        return __version__
+    except Exception:  # pragma: no cover - only when imported outside the package
+        return "unknown"
+
+
+# --------------------------------------------------------------------------- atomic I/O
+def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
+    """Write ``data`` to ``path`` through a temporary file and a rename.
+
+    Either the old file (or none) or the complete new one exists afterwards;
+    a crash never leaves a truncated file under the final name.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix="." + path.name + ".", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def atomic_write_text(path: str | os.PathLike, text: str) -> None:
+    """Text version of :func:`atomic_write_bytes` (UTF-8)."""
+    atomic_write_bytes(path, text.encode("utf-8"))
+
+
+def write_image(path: str | os.PathLike, image: np.ndarray) -> None:
+    """Write a 8/16-bit PNG or a float32 TIFF atomically (format from the suffix)."""
+    import cv2
+
+    path = Path(path)
+    image = np.asarray(image)
+    suffix = path.suffix.lower()
+    if suffix == ".png" and image.dtype not in (np.uint8, np.uint16):
+        raise ValueError(f"PNG frames must be uint8 or uint16, got {image.dtype}")
+    if suffix in (".tif", ".tiff") and image.dtype == np.float64:
+        image = image.astype(np.float32)
+    ok, buf = cv2.imencode(suffix, image)
+    if not ok:
+        raise OSError(f"could not encode {path.name} as {suffix}")
+    atomic_write_bytes(path, buf.tobytes())
+
+
+def read_image(path: str | os.PathLike) -> np.ndarray:
+    """Read a frame unchanged (8/16-bit stays integer, TIFF float stays float).
+
+    Raises
+    ------
+    SessionError
+        If the file is missing or is not a readable image.
+    """
+    import cv2
+
+    path = Path(path)
+    if not path.is_file():
+        raise SessionError(f"frame file is missing: {path}")
+    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if img is None:
+        raise SessionError(f"not a readable image (truncated or wrong format?): {path}")
+    if img.ndim == 3:  # colour capture from other hardware: use luminance
+        img = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
+    return img
+
+
+# --------------------------------------------------------------------------- calibration
+@dataclass
+class Calibration:
+    """Camera and projector models of a rig, plus the turntable axis if known.
+
+    The projector's ``R, t`` are the stereo extrinsics ``X_p = R X_c + T``
+    (``cv2.stereoCalibrate``'s convention). Lengths in mm.
+    """
+
+    camera: PinholeModel
+    projector: PinholeModel
+    turntable_axis_point: np.ndarray | None = None
+    turntable_axis_direction: np.ndarray | None = None
+    rms: dict = field(default_factory=dict)
+    source: str = ""
+
+    def to_dict(self) -> dict:
+        d = {"camera": self.camera.to_dict(), "projector": self.projector.to_dict(),
+             "rms": dict(self.rms), "source": self.source}
+        if self.turntable_axis_point is not None:
+            d["turntable_axis_point"] = np.asarray(self.turntable_axis_point).tolist()
+            d["turntable_axis_direction"] = np.asarray(self.turntable_axis_direction).tolist()
+        return d
+
+
+def save_calibration(path: str | os.PathLike, calib: Calibration) -> None:
+    """Write a calibration as OpenCV FileStorage YAML (readable by ``cv2.FileStorage``).
+
+    Keys: ``camera_matrix``, ``camera_distortion``, ``camera_size`` (w, h),
+    ``projector_matrix``, ``projector_distortion``, ``projector_size``, ``R``,
+    ``T`` (projector from camera, mm), optional ``turntable_axis_point`` and
+    ``turntable_axis_direction``, ``date``, ``software_version``, ``source``.
+    """
+    import cv2
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix="." + path.stem + ".", suffix=".yml", dir=path.parent)
+    os.close(fd)
+    try:
+        fs = cv2.FileStorage(tmp, cv2.FILE_STORAGE_WRITE)
+        cam, prj = calib.camera, calib.projector
+        fs.write("camera_matrix", cam.K)
+        fs.write("camera_distortion", cam.dist.reshape(1, 5))
+        fs.write("camera_size", np.array(cam.size, dtype=np.int32).reshape(1, 2))
+        fs.write("projector_matrix", prj.K)
+        fs.write("projector_distortion", prj.dist.reshape(1, 5))
+        fs.write("projector_size", np.array(prj.size, dtype=np.int32).reshape(1, 2))
+        fs.write("R", prj.R)
+        fs.write("T", prj.t.reshape(3, 1))
+        if calib.turntable_axis_point is not None:
+            fs.write("turntable_axis_point",
+                     np.asarray(calib.turntable_axis_point, dtype=np.float64).reshape(3, 1))
+            fs.write("turntable_axis_direction",
+                     np.asarray(calib.turntable_axis_direction, dtype=np.float64).reshape(3, 1))
+        for k, v in calib.rms.items():
+            fs.write(f"rms_{k}", float(v))
+        fs.write("date", _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"))
+        fs.write("software_version", _software_version())
+        fs.write("source", calib.source or "unspecified")
+        fs.release()
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+
+
+def load_calibration(path: str | os.PathLike, *, camera_size: tuple[int, int] | None = None
+                     ) -> Calibration:
+    """Read a calibration written by :func:`save_calibration` (or by hand).
+
+    Parameters
+    ----------
+    path : path-like
+        OpenCV FileStorage YAML/XML file.
+    camera_size : (int, int), optional
+        If given, the calibration's camera size must match (frames of another
+        size cannot be measured with it).
+
+    Raises
+    ------
+    SessionError
+        Missing file, missing keys (named), wrong shapes, or a size mismatch.
+    """
+    import cv2
+
+    path = Path(path)
+    if not path.is_file():
+        raise SessionError(f"calibration file is missing: {path}")
+    try:
+        fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
+    except (cv2.error, SystemError) as exc:
+        raise SessionError(f"{path} is not an OpenCV FileStorage file") from exc
+    if not fs.isOpened():
+        raise SessionError(f"{path} is not an OpenCV FileStorage file")
+
+    def mat(key: str, shape: tuple[int, ...] | None, required: bool = True) -> np.ndarray | None:
+        node = fs.getNode(key)
+        if node.empty():
+            if required:
+                raise SessionError(f"{path.name}: key '{key}' is missing")
+            return None
+        m = node.mat()
+        if m is None:
+            raise SessionError(f"{path.name}: key '{key}' is not a matrix")
+        m = np.asarray(m, dtype=np.float64)
+        if shape is not None and m.size != int(np.prod(shape)):
+            raise SessionError(f"{path.name}: '{key}' has {m.size} values, expected {shape}")
+        return m.reshape(shape) if shape is not None else m
+
+    try:
+        cam_size = tuple(int(v) for v in mat("camera_size", (2,)))
+        prj_size = tuple(int(v) for v in mat("projector_size", (2,)))
+        camera = PinholeModel(K=mat("camera_matrix", (3, 3)), size=cam_size,
+                              dist=_dist5(mat("camera_distortion", None)))
+        projector = PinholeModel(K=mat("projector_matrix", (3, 3)), size=prj_size,
+                                 dist=_dist5(mat("projector_distortion", None)),
+                                 R=mat("R", (3, 3)), t=mat("T", (3,)))
+        ap = mat("turntable_axis_point", (3,), required=False)
+        ad = mat("turntable_axis_direction", (3,), required=False)
+        rms = {}
+        for key in ("camera", "projector", "stereo"):
+            n = fs.getNode(f"rms_{key}")
+            if not n.empty():
+                rms[key] = float(n.real())
+        src = fs.getNode("source")
+        source = src.string() if not src.empty() else ""
+    except ValueError as exc:
+        if isinstance(exc, SessionError):
+            raise
+        raise SessionError(f"{path.name}: {exc}") from exc
+    finally:
+        fs.release()
+    if camera_size is not None and tuple(camera_size) != camera.size:
+        raise SessionError(
+            f"{path.name} is for a {camera.size[0]}x{camera.size[1]} camera, "
+            f"but the frames are {camera_size[0]}x{camera_size[1]}")
+    return Calibration(camera, projector, ap, ad, rms, source)
+
+
+def _dist5(d: np.ndarray | None) -> np.ndarray:
+    d = np.zeros(5) if d is None else np.asarray(d, dtype=np.float64).ravel()
+    if d.size > 5 and np.any(d[5:]):
+        raise SessionError("only the 5-coefficient OpenCV distortion (k1 k2 p1 p2 k3) is supported")
+    return np.concatenate([d[:5], np.zeros(max(0, 5 - d.size))])
+
+
+# --------------------------------------------------------------------------- PLY
+def write_ply(path: str | os.PathLike, points: np.ndarray, *, normals: np.ndarray | None = None,
+              scalars: dict[str, np.ndarray] | None = None,
+              colors: np.ndarray | None = None) -> None:
+    """Write a binary little-endian PLY point cloud atomically.
+
+    Parameters
+    ----------
+    points : (M, 3) float
+        Coordinates (mm).
+    normals : (M, 3) float, optional
+        Stored as ``nx ny nz``.
+    scalars : dict of (M,) arrays, optional
+        Extra float32 vertex properties, e.g. ``intensity``, ``modulation``.
+    colors : (M, 3) uint8, optional
+        Stored as ``red green blue``.
+    """
+    points = np.asarray(points, dtype=np.float64)
+    if points.ndim != 2 or points.shape[1] != 3:
+        raise ValueError(f"points must be (M, 3), got {points.shape}")
+    m = points.shape[0]
+    fields = [("x", "<f4"), ("y", "<f4"), ("z", "<f4")]
+    cols: dict[str, np.ndarray] = {"x": points[:, 0], "y": points[:, 1], "z": points[:, 2]}
+    if normals is not None:
+        normals = np.asarray(normals, dtype=np.float64).reshape(m, 3)
+        for i, n in enumerate(("nx", "ny", "nz")):
+            fields.append((n, "<f4"))
+            cols[n] = normals[:, i]
+    if colors is not None:
+        colors = np.asarray(colors).reshape(m, 3)
+        for i, n in enumerate(("red", "green", "blue")):
+            fields.append((n, "u1"))
+            cols[n] = colors[:, i]
+    for name, arr in (scalars or {}).items():
+        arr = np.asarray(arr).reshape(-1)
+        if arr.size != m:
+            raise ValueError(f"scalar '{name}' has {arr.size} values for {m} points")
+        fields.append((name, "<f4"))
+        cols[name] = arr
+    data = np.empty(m, dtype=fields)
+    for name, _ in fields:
+        data[name] = cols[name]
+    type_names = {"<f4": "float", "u1": "uchar"}
+    header = ["ply", "format binary_little_endian 1.0",
+              f"comment fringescan {_software_version()} (units: mm)", f"element vertex {m}"]
+    header += [f"property {type_names[t]} {n}" for n, t in fields]
+    header.append("end_header")
+    atomic_write_bytes(path, ("\n".join(header) + "\n").encode("ascii") + data.tobytes())
+
+
+def read_ply(path: str | os.PathLike) -> dict[str, np.ndarray]:
+    """Read a binary little-endian vertex-only PLY written by :func:`write_ply`."""
+    raw = Path(path).read_bytes()
+    end = raw.find(b"end_header\n")
+    if not raw.startswith(b"ply") or end < 0:
+        raise ValueError(f"{path} is not a PLY file")
+    header = raw[:end].decode("ascii").splitlines()
+    if "format binary_little_endian 1.0" not in header:
+        raise ValueError(f"{path}: only binary little-endian PLY is read here")
+    n = 0
+    fields = []
+    types = {"float": "<f4", "uchar": "u1", "double": "<f8", "int": "<i4"}
+    for line in header:
+        parts = line.split()
+        if parts[:2] == ["element", "vertex"]:
+            n = int(parts[2])
+        elif parts and parts[0] == "property":
+            fields.append((parts[2], types[parts[1]]))
+    data = np.frombuffer(raw, dtype=fields, count=n, offset=end + len(b"end_header\n"))
+    return {name: np.array(data[name]) for name, _ in fields}
+
+
+# --------------------------------------------------------------------------- session
+@dataclass
+class ViewData:
+    """All frames of one view, grouped for the phase algorithms."""
+
+    index: int | str
+    angle_deg: float
+    stacks: dict[tuple[str, float], np.ndarray]
+    shifts: dict[tuple[str, float], np.ndarray]
+    white: np.ndarray | None
+    black: np.ndarray | None
+    gray: np.ndarray | None
+    gray_axis: str | None
+    bit_depth: int
+    content_hash: str
+
+    @property
+    def periods(self) -> dict[str, list[float]]:
+        """Periods per axis, coarse to fine."""
+        out: dict[str, list[float]] = {}
+        for axis, p in self.stacks:
+            out.setdefault(axis, []).append(p)
+        return {a: sorted(v, reverse=True) for a, v in out.items()}
+
+
+def _frame_name(i: int, spec: dict) -> str:
+    kind = spec["kind"]
+    if kind == "fringe":
+        p = spec["period_px"]
+        ptxt = f"{p:g}".replace(".", "p")
+        return f"{i:04d}_fringe_{spec['axis']}_P{ptxt}_s{spec['step']:02d}.png"
+    if kind == "gray":
+        return f"{i:04d}_gray_{spec['axis']}_b{spec['bit']:02d}.png"
+    return f"{i:04d}_{kind}.png"
+
+
+class Session:
+    """A capture session folder (see the module docstring for the layout)."""
+
+    def __init__(self, root: Path, manifest: dict) -> None:
+        self.root = Path(root)
+        self.manifest = manifest
+        self._calibration: Calibration | None = None
+
+    # ---------------------------------------------------------------- creation
+    @classmethod
+    def create(cls, root: str | os.PathLike, *, protocol, calibration: Calibration,
+               angles_deg: Iterable[float], camera_bit_depth: int,
+               device: dict | None = None, reference: bool = False,
+               exist_ok: bool = False) -> Session:
+        """Create a new session folder with the full frame plan in its manifest.
+
+        Parameters
+        ----------
+        protocol : fringescan.processing.patterns.Protocol
+            The pattern sequence captured at every view.
+        calibration : Calibration
+            Written as ``calibration.yml``.
+        angles_deg : iterable of float
+            Turntable angle of each view (degrees).
+        camera_bit_depth : int
+            Bit depth of the camera's frames (e.g. 14 stored in 16-bit PNG).
+        device : dict, optional
+            Description of the device that captured (kind, object, settings).
+        reference : bool
+            Also plan a reference-plane view (for the reference-plane method).
+        """
+        root = Path(root)
+        if (root / MANIFEST).exists() and not exist_ok:
+            raise SessionError(f"{root} already holds a session (use resume or another folder)")
+        root.mkdir(parents=True, exist_ok=True)
+        frames = [_spec_to_dict(s) for s in protocol.frames()]
+        views = []
+        for i, a in enumerate(angles_deg):
+            folder = f"view_{i:03d}"
+            views.append(_view_entry(i, float(a), folder, frames))
+        manifest = {
+            "format": FORMAT_NAME,
+            "version": FORMAT_VERSION,
+            "software": {"name": "fringescan", "version": _software_version()},
+            "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+            "device": device or {},
+            "camera": {"width": calibration.camera.width, "height": calibration.camera.height,
+                       "bit_depth": int(camera_bit_depth)},
+            "projector": {"width": calibration.projector.width,
+                          "height": calibration.projector.height,
+                          "bit_depth": int(protocol.bit_depth)},
+            "calibration": CALIBRATION,
+            "protocol": protocol.to_dict(),
+            "units": {"length": "mm", "angle": "deg", "exposure": "ms", "period": "projector px"},
+            "views": views,
+        }
+        if reference:
+            manifest["reference"] = _view_entry("reference", 0.0, "reference", frames)
+        save_calibration(root / CALIBRATION, calibration)
+        s = cls(root, manifest)
+        s.save_manifest()
+        return s
+
+    @classmethod
+    def open(cls, root: str | os.PathLike) -> Session:
+        """Open an existing session, validating its manifest.
+
+        Raises
+        ------
+        SessionError
+            When the folder or manifest is missing, of another format, of a newer
+            version, or lacks required entries (each named in the message).
+        """
+        root = Path(root)
+        mpath = root / MANIFEST
+        if not root.is_dir():
+            raise SessionError(f"no session folder at {root}")
+        if not mpath.is_file():
+            raise SessionError(f"{root} has no {MANIFEST}: not a fringescan session")
+        try:
+            manifest = json.loads(mpath.read_text(encoding="utf-8"))
+        except json.JSONDecodeError as exc:
+            raise SessionError(f"{mpath} is not valid JSON: {exc}") from exc
+        validate_manifest(manifest, where=str(mpath))
+        return cls(root, manifest)
+
+    def save_manifest(self) -> None:
+        """Write the manifest atomically."""
+        atomic_write_text(self.root / MANIFEST, json.dumps(self.manifest, indent=1))
+
+    # ---------------------------------------------------------------- accessors
+    @property
+    def views(self) -> list[dict]:
+        return self.manifest["views"]
+
+    @property
+    def view_indices(self) -> list[int]:
+        return [v["index"] for v in self.views]
+
+    def _view(self, view: int | str) -> dict:
+        if view == "reference":
+            if "reference" not in self.manifest:
+                raise SessionError("this session has no reference-plane view")
+            return self.manifest["reference"]
+        for v in self.views:
+            if v["index"] == view:
+                return v
+        raise SessionError(f"view {view} is not in this session (views: {self.view_indices})")
+
+    @property
+    def camera_bit_depth(self) -> int:
+        return int(self.manifest["camera"]["bit_depth"])
+
+    @property
+    def calibration(self) -> Calibration:
+        if self._calibration is None:
+            cam = self.manifest["camera"]
+            self._calibration = load_calibration(
+                self.root / self.manifest.get("calibration", CALIBRATION),
+                camera_size=(int(cam["width"]), int(cam["height"])))
+        return self._calibration
+
+    @property
+    def protocol(self):
+        from fringescan.processing.patterns import Protocol
+
+        if "protocol" not in self.manifest:
+            raise SessionError("this session's manifest has no protocol (hand-written frames)")
+        return Protocol.from_dict(self.manifest["protocol"])
+
+    def frame_path(self, view: int | str, i: int) -> Path:
+        v = self._view(view)
+        return self.root / v["folder"] / v["frames"][i]["file"]
+
+    def results_dir(self, view: int | str) -> Path:
+        return self.root / self._view(view)["folder"] / "results"
+
+    # ---------------------------------------------------------------- capture
+    def frame_done(self, view: int | str, i: int) -> bool:
+        """True if frame ``i`` of ``view`` exists under its final name."""
+        return self.frame_path(view, i).is_file()
+
+    def write_frame(self, view: int | str, i: int, image: np.ndarray,
+                    metadata: dict | None = None) -> Path:
+        """Store frame ``i`` of ``view`` atomically; checks size and dtype."""
+        cam = self.manifest["camera"]
+        image = np.asarray(image)
+        if image.shape != (cam["height"], cam["width"]):
+            raise SessionError(f"frame {i} of view {view} is {image.shape[1]}x{image.shape[0]}, "
+                               f"the session's camera is {cam['width']}x{cam['height']}")
+        if image.dtype not in (np.uint8, np.uint16):
+            raise SessionError(f"frames are stored as 8/16-bit integers, got {image.dtype}")
+        p = self.frame_path(view, i)
+        write_image(p, image)
+        if metadata:
+            self._view(view)["frames"][i].update(
+                {k: v for k, v in metadata.items() if k in ("exposure_ms", "timestamp")})
+        return p
+
+    def mark_view_complete(self, view: int | str) -> None:
+        """Record that every frame of ``view`` is captured (and save the manifest)."""
+        v = self._view(view)
+        missing = self.missing_frames(view)
+        if missing:
+            raise SessionError(f"view {view} still misses {len(missing)} frames")
+        v["status"] = "captured"
+        self.save_manifest()
+
+    def missing_frames(self, view: int | str | None = None) -> list[Path]:
+        """Paths of planned frames that are not on disk (all views if ``view`` is None)."""
+        views = [self._view(view)] if view is not None else list(self.views)
+        if view is None and "reference" in self.manifest:
+            views.append(self.manifest["reference"])
+        out = []
+        for v in views:
+            for f in v["frames"]:
+                p = self.root / v["folder"] / f["file"]
+                if not p.is_file():
+                    out.append(p)
+        return out
+
+    # ---------------------------------------------------------------- reading
+    def load_view(self, view: int | str) -> ViewData:
+        """Read and group the frames of one view.
+
+        Raises
+        ------
+        SessionError
+            Naming the missing or unreadable frames, or frames of the wrong size.
+        """
+        v = self._view(view)
+        missing = self.missing_frames(view)
+        if missing:
+            names = ", ".join(p.name for p in missing[:5])
+            more = f" and {len(missing) - 5} more" if len(missing) > 5 else ""
+            raise SessionError(f"view {view} is incomplete: {len(missing)} frames missing "
+                               f"({names}{more}); rescan it or resume the capture")
+        cam = self.manifest["camera"]
+        shape = (int(cam["height"]), int(cam["width"]))
+        h = hashlib.sha256()
+        groups: dict[tuple[str, float], list[tuple[float, np.ndarray]]] = {}
+        gray: list[tuple[int, np.ndarray]] = []
+        gray_axis = None
+        white = black = None
+        for f in v["frames"]:
+            p = self.root / v["folder"] / f["file"]
+            img = read_image(p)
+            if img.shape != shape:
+                raise SessionError(f"{p} is {img.shape[1]}x{img.shape[0]}, "
+                                   f"the manifest says {shape[1]}x{shape[0]}")
+            h.update(f["file"].encode())
+            h.update(img.tobytes())
+            imgf = img.astype(np.float64)
+            kind = f["kind"]
+            if kind == "fringe":
+                key = (f["axis"], float(f["period_px"]))
+                groups.setdefault(key, []).append((float(f["shift_rad"]), imgf))
+            elif kind == "gray":
+                gray.append((int(f["bit"]), imgf))
+                gray_axis = f["axis"]
+            elif kind == "white":
+                white = imgf
+            elif kind == "black":
+                black = imgf
+        stacks = {k: np.stack([im for _, im in g]) for k, g in groups.items()}
+        shifts = {k: np.array([s for s, _ in g]) for k, g in groups.items()}
+        gray_stack = np.stack([im for _, im in sorted(gray, key=lambda t: t[0])]) if gray else None
+        return ViewData(index=v["index"], angle_deg=float(v.get("angle_deg", 0.0)),
+                        stacks=stacks, shifts=shifts, white=white, black=black,
+                        gray=gray_stack, gray_axis=gray_axis,
+                        bit_depth=self.camera_bit_depth, content_hash=h.hexdigest())
+
+    # ---------------------------------------------------------------- results
+    def write_point_cloud(self, view: int | str, cloud: dict, name: str = "points") -> Path:
+        """Write an organised cloud's valid points as ``results/<name>.ply``.
+
+        ``cloud`` holds ``points`` (H, W, 3) and optionally ``valid`` (H, W),
+        ``normals`` (H, W, 3) and per-pixel scalars ``intensity``,
+        ``modulation``, ``uncertainty`` (H, W).
+        """
+        pts = np.asarray(cloud["points"])
+        valid = np.asarray(cloud.get("valid", np.all(np.isfinite(pts), axis=-1)))
+        valid &= np.all(np.isfinite(pts), axis=-1)
+        normals = cloud.get("normals")
+        if normals is not None:
+            normals = np.asarray(normals)
+            valid &= np.all(np.isfinite(normals), axis=-1)
+        scalars = {k: np.asarray(cloud[k])[valid] for k in ("intensity", "modulation",
+                                                            "uncertainty") if k in cloud}
+        path = self.results_dir(view) / f"{name}.ply"
+        write_ply(path, pts[valid], normals=None if normals is None else normals[valid],
+                  scalars=scalars)
+        v = self._view(view)
+        v.setdefault("results", {})[name] = str(path.relative_to(self.root / v["folder"]))
+        v["status"] = "processed"
+        self.save_manifest()
+        return path
+
+    def write_result_image(self, view: int | str, name: str, image: np.ndarray) -> Path:
+        """Write a float map (phase, modulation) as ``results/<name>.tiff`` (float32)."""
+        path = self.results_dir(view) / f"{name}.tiff"
+        write_image(path, np.asarray(image, dtype=np.float32))
+        return path
+
+
+def _spec_to_dict(spec) -> dict:
+    d = {"kind": spec.kind, "axis": spec.axis,
+         "period_px": None if spec.period_px is None else float(spec.period_px),
+         "step": int(spec.step),
+         "shift_rad": None if spec.shift_rad is None else float(spec.shift_rad),
+         "bit": None if spec.bit is None else int(spec.bit)}
+    return d
+
+
+def _view_entry(index, angle, folder, frames) -> dict:
+    entries = []
+    for i, f in enumerate(frames):
+        e = dict(f)
+        e["file"] = "frames/" + _frame_name(i, f)
+        entries.append(e)
+    return {"index": index, "angle_deg": angle, "folder": folder, "status": "missing",
+            "frames": entries}
+
+
+def validate_manifest(m: dict, where: str = "manifest") -> None:
+    """Check a manifest (written by fringescan or by hand) and name every problem.
+
+    Raises
+    ------
+    SessionError
+        With one line per problem.
+    """
+    problems = []
+    if m.get("format") != FORMAT_NAME:
+        problems.append(f"'format' must be '{FORMAT_NAME}', got {m.get('format')!r}")
+    ver = m.get("version")
+    if not isinstance(ver, int):
+        problems.append("'version' (an integer) is missing")
+    elif ver > FORMAT_VERSION:
+        problems.append(f"version {ver} is newer than this fringescan reads ({FORMAT_VERSION}); "
+                        "update fringescan")
+    cam = m.get("camera", {})
+    for k in ("width", "height", "bit_depth"):
+        if not isinstance(cam.get(k), int) or cam.get(k) <= 0:
+            problems.append(f"camera.{k} must be a positive integer")
+    views = m.get("views")
+    if not isinstance(views, list) or not views:
+        problems.append("'views' must be a non-empty list")
+        views = []
+    all_views = list(views) + ([m["reference"]] if "reference" in m else [])
+    for v in all_views:
+        vid = v.get("index", "?")
+        if "folder" not in v:
+            problems.append(f"view {vid}: 'folder' is missing")
+        frames = v.get("frames")
+        if not isinstance(frames, list) or not frames:
+            problems.append(f"view {vid}: 'frames' must be a non-empty list")
+            continue
+        for i, f in enumerate(frames):
+            kind = f.get("kind")
+            if kind not in FRAME_KINDS:
+                problems.append(f"view {vid} frame {i}: kind must be one of {FRAME_KINDS}")
+            if "file" not in f:
+                problems.append(f"view {vid} frame {i}: 'file' is missing")
+            if kind == "fringe":
+                if f.get("axis") not in ("x", "y"):
+                    problems.append(f"view {vid} frame {i}: axis must be 'x' or 'y'")
+                p = f.get("period_px")
+                if not isinstance(p, (int, float)) or p <= 0:
+                    problems.append(f"view {vid} frame {i}: period_px must be > 0")
+                if not isinstance(f.get("shift_rad"), (int, float)):
+                    problems.append(f"view {vid} frame {i}: shift_rad (radians) is missing")
+            if kind == "gray" and not isinstance(f.get("bit"), int):
+                problems.append(f"view {vid} frame {i}: gray frames need an integer 'bit'")
+    if problems:
+        raise SessionError(f"{where}:\n  - " + "\n  - ".join(problems))

@@ -1,0 +1,16 @@
+#!/usr/bin/env bash
+# The main job on the built-in virtual rig: set up, capture a short turntable session of the
+# Stanford bunny (4 views x 90 degrees, 4-step fringes at 2048/128/16 px), and process it to
+# per-view point clouds. Output: demo_session/ (frames, manifest, calibration, results/*.ply).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+bash scripts/setup.sh
+. .venv/bin/activate
+OUT=${1:-demo_session}
+if [ -f "$OUT/session.json" ]; then
+  fringescan scan "$OUT" --resume
+else
+  fringescan scan "$OUT" --object bunny --views 4 --step-deg 90 --protocol demo
+fi
+fringescan process "$OUT"
+echo "demo: point clouds are in $OUT/view_*/results/points.ply"
