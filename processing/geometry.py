@@ -14,7 +14,6 @@ from __future__ import annotations
 from typing import NamedTuple
 
 import numpy as np
-
 from fringescan.processing.camera import PinholeModel
 
 __all__ = [
@@ -88,7 +87,8 @@ class TriangulationResult(NamedTuple):
 
 def _check_axis(axis: str) -> int:
     if axis not in ("x", "y"):
-        raise ValueError(f"axis must be 'x' (projector column) or 'y' (projector row), got {axis!r}")
+        raise ValueError(f"axis must be 'x' (projector column) or 'y' (projector row), "
+                         f"got {axis!r}")
     return 0 if axis == "x" else 1
 
 
@@ -102,6 +102,23 @@ def _intersect(o_p: np.ndarray, d_p: np.ndarray, n: np.ndarray) -> tuple[np.ndar
         ok = np.abs(denom) > _PARALLEL_COS * n_norm  # d_p is a unit vector
     ok &= np.isfinite(s) & (s > 0)  # s > 0: in front of the camera
     return s, ok
+
+
+def _undistort_from(model: PinholeModel, target: np.ndarray, x0: np.ndarray,
+                    max_iter: int = 30, tol: float = 1e-15) -> np.ndarray:
+    """Undistort ``target`` (N, 2) by fixed-point steps from the warm start ``x0``.
+
+    ``x <- x - (distort(x) - target)`` contracts by ``|J - I| ~ 3 |k1| r^2``; from
+    a nearby start a few steps reach ``tol`` (much cheaper than a cold start).
+    """
+    x = x0.copy()
+    for _ in range(max_iter):
+        step = model.distort_normalized(x) - target
+        x -= step
+        with np.errstate(invalid="ignore"):
+            if not np.nanmax(np.abs(step), initial=0.0) > tol:
+                break
+    return x
 
 
 def _triangulate_flat(camera: PinholeModel, projector: PinholeModel, uv: np.ndarray,
@@ -135,11 +152,18 @@ def _triangulate_flat(camera: PinholeModel, projector: PinholeModel, uv: np.ndar
         for _ in range(int(iterations)):
             X_p = o_p + s[:, None] * d_p
             with np.errstate(divide="ignore", invalid="ignore"):
-                pix = projector.normalized_to_pixel(X_p[:, :2] / X_p[:, 2:3])
-            both = np.empty_like(pix)
-            both[:, k] = c
-            both[:, 1 - k] = pix[:, 1 - k]
-            xn = projector.pixel_to_normalized(both)
+                xn = X_p[:, :2] / X_p[:, 2:3]
+            xd = projector.distort_normalized(xn)  # where the current point is imaged
+            # Target in distorted normalised coordinates: the given coordinate and the
+            # current point's other pixel coordinate (K is affine, so this is exact).
+            target = xd.copy()
+            if k == 0:
+                target[:, 0] = (c - cx - skew * xd[:, 1]) / fx
+            else:
+                u_cur = fx * xd[:, 0] + skew * xd[:, 1] + cx
+                target[:, 1] = (c - cy) / fy
+                target[:, 0] = (u_cur - cx - skew * target[:, 1]) / fx
+            xn = _undistort_from(projector, target, xn)
             n = np.zeros((idx.size, 3))
             n[:, k] = 1.0
             n[:, 2] = -xn[:, k]
@@ -553,7 +577,8 @@ def points_to_cloud(points: np.ndarray, valid: np.ndarray | None = None,
             raise ValueError(f"valid must have shape {hw}, got {v.shape}")
         keep &= v.astype(bool)
     index = np.flatnonzero(keep.ravel())
-    out: dict[str, np.ndarray] = {"points": p.reshape(-1, 3)[index], "index": index.astype(np.int64)}
+    out: dict[str, np.ndarray] = {"points": p.reshape(-1, 3)[index],
+                                  "index": index.astype(np.int64)}
     for name, arr in (attributes or {}).items():
         if name in ("points", "index"):
             raise ValueError(f"attribute name {name!r} is reserved")
