@@ -40,7 +40,8 @@ def resource_path(*parts: str) -> pathlib.Path:
     for p in parts:
         pp = pathlib.PurePosixPath(str(p))
         if not str(p) or pp.is_absolute() or ".." in pp.parts:
-            raise ValueError(f"resource path components must be relative and without '..', got {p!r}")
+            raise ValueError(
+                f"resource path components must be relative and without '..', got {p!r}")
     root = resources.files(__name__)
     # ``files()`` of a regular (on-disk) package is a pathlib.Path already; the
     # package_data in setup.cfg keeps the files on disk in an installed wheel too.
