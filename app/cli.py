@@ -71,13 +71,14 @@ def cmd_scan(args: argparse.Namespace) -> int:
             return _fail("--views must be at least 1")
         obj, seed = args.object, args.seed
         config = RigConfig()
-        if args.gamma is not None:
-            config.gamma = args.gamma
         protocol = get_protocol(args.protocol)
+        # The virtual projector shows the protocol's gray levels (Table 4.1 bit depth).
+        config = RigConfig(projector_bits=protocol.bit_depth,
+                           projector_gamma=1.0 if args.gamma is None else args.gamma)
     rig = VirtualRig(mesh=obj, config=config, rng=seed)
     if not args.resume:
         calib = Calibration(rig.camera_model(), rig.projector_model(),
-                            turntable_axis_point=np.asarray(config.turntable_axis_point),
+                            turntable_axis_point=np.asarray(config.turntable_axis_point_mm),
                             turntable_axis_direction=np.asarray(config.turntable_axis_direction),
                             source="virtual rig: true parameters")
         angles = [i * args.step_deg for i in range(args.views)]
@@ -138,7 +139,7 @@ def _load_graph(name_or_path: str):
 
     p = Path(name_or_path)
     if not p.is_file():
-        p = graph_path(name_or_path if name_or_path.endswith(".json") else name_or_path + ".json")
+        p = graph_path(name_or_path.removesuffix(".json"))
         if not p.is_file():
             raise FileNotFoundError(f"no graph file or built-in graph named '{name_or_path}'")
     return Graph.load(p), p
@@ -161,16 +162,22 @@ def cmd_process(args: argparse.Namespace) -> int:
                      + "\n  ".join(lines)
                      + f"\nfinish the capture with: fringescan scan {args.session} --resume")
     graph, gpath = _load_graph(graph_name)
-    src = [n for n in graph.nodes.values() if n.type_name == "source.session_view"]
-    if len(src) != 1:
-        return _fail(f"graph {gpath.name} must have exactly one 'source.session_view' node")
-    problems = graph.validate()
-    if problems:
-        return _fail(f"graph {gpath.name} is not valid:\n  " + "\n  ".join(problems))
+    sources = [n for n in graph.node_ids if graph.node_type(n) == "source.session_view"]
+    if not sources:
+        return _fail(f"graph {gpath.name} has no 'source.session_view' node to read the session")
+    if "reference" in [graph.params(n).get("reference") and "reference" for n in sources] \
+            and "reference" not in session.manifest:
+        return _fail(f"graph {gpath.name} needs a reference-plane view; capture one with "
+                     "`fringescan scan ... --reference-plane`")
     t0 = time.time()
     for v in views:
-        graph.set_param(src[0].id, "session", str(Path(args.session)))
-        graph.set_param(src[0].id, "view", int(v))
+        for n in sources:
+            graph.set_param(n, "path", str(Path(args.session)))
+            if not graph.params(n).get("reference"):
+                graph.set_param(n, "view", int(v))
+        problems = graph.validate()
+        if problems:
+            return _fail(f"graph {gpath.name} is not valid:\n  " + "\n  ".join(problems))
         bar = TqdmProgress(f"process view {v}", disable=args.quiet)
         results = graph.execute(progress=bar)
         bar.close()

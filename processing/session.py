@@ -621,6 +621,9 @@ class Session:
             valid &= np.all(np.isfinite(normals), axis=-1)
         scalars = {k: np.asarray(cloud[k])[valid] for k in ("intensity", "modulation",
                                                             "uncertainty") if k in cloud}
+        # The pixel of each point, so the organised cloud can be rebuilt from the PLY.
+        rows, cols = np.nonzero(valid)
+        scalars["row"], scalars["col"] = rows, cols
         path = self.results_dir(view) / f"{name}.ply"
         write_ply(path, pts[valid], normals=None if normals is None else normals[valid],
                   scalars=scalars)
