@@ -21,7 +21,8 @@ class TqdmProgress:
         from tqdm import tqdm
 
         self._bar = tqdm(total=1000, desc=desc, unit="‰", disable=disable, leave=True,
-                         bar_format="{desc}: {percentage:3.0f}%|{bar}| {elapsed}<{remaining} {postfix}")
+                         bar_format="{desc}: {percentage:3.0f}%|{bar}| "
+                                    "{elapsed}<{remaining} {postfix}")
         self._last = 0
 
     def update(self, fraction: float, message: str = "") -> None:
@@ -95,7 +96,8 @@ def cmd_scan(args: argparse.Namespace) -> int:
     if "reference" in session.manifest:
         views.append(("reference", "reference", 0.0))
     specs = protocol.frames()
-    total = sum(1 for _, vid, _ in views for i in range(len(specs)) if not session.frame_done(vid, i))
+    total = sum(1 for _, vid, _ in views for i in range(len(specs))
+                if not session.frame_done(vid, i))
     bar = TqdmProgress(f"scan {out.name}", disable=args.quiet)
     done = 0
     t0 = time.time()
@@ -157,7 +159,8 @@ def cmd_process(args: argparse.Namespace) -> int:
     incomplete = {v: session.missing_frames(v) for v in views}
     incomplete = {v: m for v, m in incomplete.items() if m}
     if incomplete:
-        lines = [f"view {v}: {len(m)} frames missing, first {m[0].name}" for v, m in incomplete.items()]
+        lines = [f"view {v}: {len(m)} frames missing, first {m[0].name}"
+                 for v, m in incomplete.items()]
         return _fail("the session is incomplete, nothing was processed:\n  "
                      + "\n  ".join(lines)
                      + f"\nfinish the capture with: fringescan scan {args.session} --resume")
@@ -236,7 +239,8 @@ def cmd_nodes(args: argparse.Namespace) -> int:
     for name in sorted(reg.types()):
         cls = reg.get(name)
         params = ", ".join(f"{p.name}[{p.unit}]" if p.unit else p.name for p in cls.params)
-        print(f"{name} (v{cls.version}): {cls.description.splitlines()[0] if cls.description else ''}"
+        summary = cls.description.splitlines()[0] if cls.description else ""
+        print(f"{name} (v{cls.version}): {summary}"
               + (f"\n    params: {params}" if params else ""))
     for ep, msg in reg.errors:
         print(f"skipped plugin '{ep}': {msg}", file=sys.stderr)
@@ -286,7 +290,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="also capture a flat reference plane (for the reference-plane method)")
     s.add_argument("--seed", type=int, default=0, help="noise seed (default: 0)")
     s.add_argument("--resume", action="store_true",
-                   help="continue an interrupted capture in OUTPUT (settings come from its manifest)")
+                   help="continue an interrupted capture in OUTPUT (settings come from its "
+                        "manifest)")
     s.add_argument("--quiet", action="store_true", help="no progress bar")
     s.set_defaults(func=cmd_scan)
 

@@ -27,6 +27,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+
 from fringescan.devices.base import Camera, Projector, Turntable
 from fringescan.processing.camera import PinholeModel, look_at
 
@@ -236,6 +237,7 @@ def load_mesh(name_or_path: str | pathlib.Path, *, scale: float | None = None):
     [127.0, 150.0, 127.0]
     """
     import open3d as o3d
+
     from fringescan.resources import mesh_path
 
     p = mesh_path(str(name_or_path)) if str(name_or_path) in available_meshes() \

@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
 from fringescan.plugins.graph import Graph, Node, Param, Port
 from fringescan.processing.progress import Progress, check_cancelled
 

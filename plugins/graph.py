@@ -77,6 +77,7 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, ClassVar
 
 import numpy as np
+
 from fringescan.processing.progress import (
     Cancelled,
     Progress,

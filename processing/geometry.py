@@ -14,6 +14,7 @@ from __future__ import annotations
 from typing import NamedTuple
 
 import numpy as np
+
 from fringescan.processing.camera import PinholeModel
 
 __all__ = [

@@ -12,8 +12,6 @@ if [ -z "${DISPLAY:-}" ] && command -v Xvfb >/dev/null; then
   trap 'kill $XVFB_PID 2>/dev/null || true' EXIT
   export DISPLAY=:99
 fi
-echo "== layer contracts (processing/ and devices/ never import Qt; layers only import downwards)"
-lint-imports
 echo "== ruff"
 ruff check .
 echo "== pytest"

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from scipy.special import binom
+
 from fringescan.processing.analysis import (
     appendix_e_budget,
     fit_cylinder,
@@ -16,7 +18,6 @@ from fringescan.processing.analysis import (
     saturated_fraction,
     uncertainty_budget,
 )
-from scipy.special import binom
 
 # --- frame quality ----------------------------------------------------------------------------
 

@@ -6,6 +6,7 @@ import json
 
 import numpy as np
 import pytest
+
 from fringescan.plugins import builtin
 from fringescan.plugins.graph import Graph, GraphError, ResultCache, content_hash
 from fringescan.plugins.registry import Registry, discover

@@ -7,6 +7,7 @@ import time
 
 import numpy as np
 import pytest
+
 from fringescan.devices.base import Camera, DeviceError, Frame, Projector, Turntable
 from fringescan.devices.virtual import (
     RigConfig,

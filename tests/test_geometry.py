@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+
 from fringescan.processing.camera import PinholeModel, look_at
 from fringescan.processing.geometry import (
     TriangulationResult,

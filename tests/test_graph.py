@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+
 from fringescan.plugins import registry as registry_mod
 from fringescan.plugins.graph import (
     FORMAT_VERSION,

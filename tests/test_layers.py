@@ -7,8 +7,6 @@ import subprocess
 import sys
 from pathlib import Path
 
-import fringescan
-
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -47,6 +45,56 @@ def test_processing_does_not_import_open3d_at_import_time():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "False", "processing/ must import open3d lazily, inside functions"
+
+
+# What each layer may import from the project (ARCHITECTURE.md; resources/ is data). import-linter cannot
+# check this layout (grimp needs top-level packages; ours are mapped under fringescan
+# by package_dir), so the rule is checked here by walking every import statement.
+ALLOWED = {
+    "processing": {"processing", "resources"},
+    "devices": {"processing", "devices", "resources"},
+    "plugins": {"processing", "devices", "plugins", "resources"},
+    "app": {"processing", "devices", "plugins", "app", "resources"},
+    "resources": {"resources"},
+}
+QT = ("PySide6", "PyQt5", "PyQt6", "qtpy", "pyvistaqt")
+
+
+def _imports(path: Path) -> list[tuple[int, str, bool]]:
+    """(line, imported module, at module top level) for every import in a file."""
+    import ast
+
+    tree = ast.parse(path.read_text(encoding="utf-8"))
+    top = {id(n) for n in tree.body}
+    out = []
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            out += [(node.lineno, a.name, id(node) in top) for a in node.names]
+        elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+            out.append((node.lineno, node.module, id(node) in top))
+    return out
+
+
+def test_layers_import_only_downwards_and_never_qt_below_app():
+    problems = []
+    for layer, allowed in ALLOWED.items():
+        for path in (ROOT / layer).rglob("*.py"):
+            rel = path.relative_to(ROOT)
+            for line, mod, _ in _imports(path):
+                parts = mod.split(".")
+                if parts[0] == "fringescan" and len(parts) > 1 and parts[1] in ALLOWED:
+                    if parts[1] not in allowed:
+                        problems.append(f"{rel}:{line} imports {mod} ({layer} may use {allowed})")
+                if layer != "app" and parts[0] in QT:
+                    problems.append(f"{rel}:{line} imports Qt ({mod}) below app/")
+    assert not problems, "\n".join(problems)
+
+
+def test_processing_imports_open3d_only_inside_functions():
+    problems = [f"{p.relative_to(ROOT)}:{line}"
+                for p in (ROOT / "processing").rglob("*.py")
+                for line, mod, top in _imports(p) if mod.split(".")[0] == "open3d" and top]
+    assert not problems, problems
 
 
 def test_no_qt_import_statements_below_app():

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+
 from fringescan.devices.virtual import RigConfig, VirtualRig, load_mesh, rotation_about_axis
 
 # Quarter resolution with the default field of view (f scaled with the size).

@@ -8,6 +8,7 @@ expression, kept in :func:`relative_modulation_mask` so it can be tested alone).
 from __future__ import annotations
 
 import numpy as np
+
 from fringescan.plugins.graph import Node, Param, Port
 from fringescan.processing.progress import check_cancelled
 
