@@ -148,6 +148,8 @@ def _load_graph(name_or_path: str):
 
 
 def cmd_process(args: argparse.Namespace) -> int:
+    import numpy as np
+
     from fringescan.processing.session import Session
 
     session = Session.open(args.session)
@@ -186,6 +188,12 @@ def cmd_process(args: argparse.Namespace) -> int:
         bar.close()
         written = [val for outs in results.values() for key, val in outs.items()
                    if key == "path" and val]
+        # Declared image results (a height map, a phase map) go beside the frames.
+        for ref in graph.outputs:
+            node_id, port = ref.split(".", 1)
+            value = results.get(node_id, {}).get(port)
+            if isinstance(value, np.ndarray) and value.ndim == 2:
+                written.append(session.write_result_image(v, f"{node_id}_{port}", value))
         npts = [outs.get("n_points") for outs in results.values() if "n_points" in outs]
         print(f"view {v}: " + ", ".join(str(w) for w in written)
               + (f" ({npts[0]} points)" if npts else ""))

@@ -106,8 +106,10 @@ def main() -> None:
     params.methodId = cv2.structured_light.FTP
     sp_ftp = cv2.structured_light.SinusoidalPattern_create(params)
     _, cv_pats_ftp = sp_ftp.generate()
-    rows.append(("  peer: OpenCV SinusoidalPattern FTP phase map (1 frame)",
-                 timeit(lambda: sp_ftp.computePhaseMap(cv_pats_ftp[:1]), args.repeat), ""))
+    # OpenCV's FTP analyses the first image but segfaults when given only one (5.1.0),
+    # so it gets its generated list, as its own sample does.
+    rows.append(("  peer: OpenCV SinusoidalPattern FTP phase map (1 frame analysed)",
+                 timeit(lambda: sp_ftp.computePhaseMap(cv_pats_ftp), args.repeat), ""))
 
     # --- temporal unwrapping --------------------------------------------------------------
     periods = (2048, 512, 256, 128, 64, 32, 16, 8, 4)

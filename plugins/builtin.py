@@ -425,16 +425,22 @@ class SubtractReferenceNode(Node):
     category = "unwrap"
     description = "Phase difference to a reference plane (removes the carrier)."
     inputs = (
-        Port("phase", "phase", "unwrapped object phase, rad"),
-        Port("reference", "phase", "unwrapped reference-plane phase, rad"),
+        Port("phase", "phase", "object phase, rad"),
+        Port("reference", "phase", "reference-plane phase, rad"),
     )
     outputs = (Port("phase", "phase", "phase difference, rad"),)
+    params = (
+        Param("rewrap", "bool", False,
+              description="wrap the difference to (-pi, pi] (for wrapped inputs, before "
+                          "spatial unwrapping)"),
+    )
 
     def run(self, inputs: dict, params: dict, progress: Progress) -> dict:
         from fringescan.processing.unwrap import subtract_reference
 
         check_cancelled(progress)
-        return {"phase": subtract_reference(inputs["phase"], inputs["reference"])}
+        return {"phase": subtract_reference(inputs["phase"], inputs["reference"],
+                                            rewrap=params["rewrap"])}
 
 
 class RemovePlaneNode(Node):
@@ -695,17 +701,19 @@ def builtin_graphs() -> dict[str, Graph]:
                                            {"max_angle_deg": 70.0}),
     }
     g = Graph(registry=_registry())
+    # Subtract the wrapped phases first and unwrap the difference once: unwrapping the
+    # object and the reference separately would leave an arbitrary 2 pi k between them.
     for prefix, ref in (("", False), ("reference_", True)):
         g.add_node("source.session_view", {"reference": ref}, node_id=f"{prefix}source")
         g.add_node("phase.fft", {"period_px": 16.0}, node_id=f"{prefix}fft")
-        g.add_node("unwrap.floodfill", node_id=f"{prefix}unwrap")
         g.connect(f"{prefix}source.frames", f"{prefix}fft.frames")
-        g.connect(f"{prefix}fft.phase", f"{prefix}unwrap.phase")
-    g.add_node("unwrap.subtract_reference", node_id="difference")
+    g.add_node("unwrap.subtract_reference", {"rewrap": True}, node_id="difference")
+    g.add_node("unwrap.floodfill", node_id="unwrap")
     g.add_node("geometry.height_from_phase", node_id="height")
-    g.connect("unwrap.phase", "difference.phase")
-    g.connect("reference_unwrap.phase", "difference.reference")
-    g.connect("difference.phase", "height.phase")
+    g.connect("fft.phase", "difference.phase")
+    g.connect("reference_fft.phase", "difference.reference")
+    g.connect("difference.phase", "unwrap.phase")
+    g.connect("unwrap.phase", "height.phase")
     g.add_output("height.height")
     graphs["fft-single"] = g
     return graphs

@@ -614,9 +614,6 @@ def phase_fft(
         _edge_taper(height, min(taper_px, height // 4))[:, None]
         * _edge_taper(width, min(taper_px, width // 4))[None, :]
     )
-    analytic = scipy.fft.ifft2(
-        band * scipy.fft.fft2((img - img.mean()) * taper, workers=-1), workers=-1
-    )
     u = np.arange(width, dtype=np.float64)[None, :]
     v = np.arange(height, dtype=np.float64)[:, None]
     carrier_wave = np.exp(2j * np.pi * (f_u * u + f_v * v))
@@ -629,8 +626,12 @@ def phase_fft(
     # pattern analytic = z r_plus + conj(z) r_minus with z = b/2 exp(i Omega0);
     # solving this 2 x 2 real system per pixel removes the taper's gain and
     # the conjugate lobe's leakage.
-    r_plus = bandpass(taper * carrier_wave)
-    r_minus = bandpass(taper * np.conj(carrier_wave))
+    spectrum = scipy.fft.fft2(taper * carrier_wave, workers=-1)
+    r_plus = scipy.fft.ifft2(band * spectrum, workers=-1)
+    # The taper is real, so F[conj(g)](k) = conj(F[g](-k)): the conjugate carrier's
+    # spectrum is the plain one's reflected, with no second forward transform.
+    reflected = np.roll(spectrum[::-1, ::-1], 1, axis=(0, 1))
+    r_minus = scipy.fft.ifft2(band * np.conj(reflected), workers=-1)
     det = np.abs(r_plus) ** 2 - np.abs(r_minus) ** 2
     z = (analytic * np.conj(r_plus) - np.conj(analytic) * r_minus) / det  # b/2 exp(i Omega0)
     modulation = 2.0 * np.abs(z)

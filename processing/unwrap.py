@@ -8,16 +8,13 @@ float maps and ``False`` in masks.
 
 from __future__ import annotations
 
-import os
 from collections.abc import Sequence
-from concurrent.futures import ThreadPoolExecutor
 from typing import NamedTuple
 
 import numpy as np
 
 TWO_PI = 2.0 * np.pi
 _INV_2PI = 1.0 / TWO_PI
-_TEMPORAL_BLOCK_PIXELS = 65536  # ~512 kB per float64 buffer: the working set stays in cache
 
 
 # --------------------------------------------------------------------------- helpers
@@ -41,13 +38,6 @@ def _as_mask(mask: np.ndarray | None, shape: tuple[int, ...], name: str = "mask"
     if m.dtype != bool:
         raise ValueError(f"{name} must be a boolean array, got dtype {m.dtype}")
     return m
-
-
-def _n_threads() -> int:
-    try:
-        return max(1, len(os.sched_getaffinity(0)))
-    except AttributeError:  # pragma: no cover - not Linux
-        return max(1, os.cpu_count() or 1)
 
 
 def wrap(phase: np.ndarray) -> np.ndarray:
@@ -134,64 +124,6 @@ def _as_map_list(wrapped_phases: np.ndarray | Sequence[np.ndarray]) -> list[np.n
     return maps
 
 
-def _temporal_rows(
-    maps: list[np.ndarray],
-    ratios: np.ndarray,
-    d_cycles: float,
-    inv_thr_cycles: np.ndarray,
-    cut_cycles: float,
-    mask: np.ndarray | None,
-    rows: range,
-    block_rows: int,
-    out_phase: np.ndarray,
-    out_order: np.ndarray,
-    out_ambiguous: np.ndarray,
-) -> None:
-    """Unwrap rows ``rows`` in cache-sized blocks, reusing the buffers (one thread)."""
-    import cv2
-
-    W = out_phase.shape[1]
-    nb = min(block_rows, len(rows))
-    buf = np.empty((5, nb, W))
-    for r0 in range(rows.start, rows.stop, nb):
-        r1 = min(r0 + nb, rows.stop)
-        h = r1 - r0
-        f, c, t, k, res = (buf[j, :h] for j in range(5))
-        # Work in cycles (phase / 2 pi): the coarsest map with its cut moved into the
-        # unused part of the circle, c0 = mod(f0 + d, 1) - d = f0 - floor(f0 + d).
-        np.multiply(maps[0][r0:r1], _INV_2PI, out=f)
-        np.add(f, d_cycles, out=c)
-        np.floor(c, out=k)
-        np.subtract(f, k, out=c)
-        if len(maps) == 1:
-            np.negative(k, out=k)  # fringe order of the coarsest map itself
-        if mask is not None:
-            c[~mask[r0:r1]] = np.nan
-        res[...] = 0.0
-        if cut_cycles > 0:
-            # Pixels whose coarsest phase lies within eps of the cut may sit on its wrong
-            # side (no residual can tell): flag them.
-            np.add(c, d_cycles, out=t)
-            np.minimum(t, 1.0 - t, out=t)
-            res[t < cut_cycles] = 2.0
-        for i in range(1, len(maps)):
-            m = np.ascontiguousarray(maps[i][r0:r1], dtype=np.float64)
-            # Fused OpenCV arithmetic: 5 passes per map instead of 8 with numpy.
-            cv2.addWeighted(c, ratios[i - 1], m, -_INV_2PI, 0.0, dst=t)  # reference, Eq. 3.24
-            np.rint(t, out=k)  # fringe order of map i
-            cv2.absdiff(t, k, dst=t)  # |rounding residual| (cycles)
-            np.multiply(t, inv_thr_cycles[i - 1], out=t)  # in units of this step's margin
-            cv2.max(res, t, dst=res)
-            cv2.scaleAdd(m, _INV_2PI, k, dst=c)  # absolute cycles of map i
-        np.multiply(c, TWO_PI, out=out_phase[r0:r1])
-        bad = np.isnan(c)  # NaN in any map propagates into c
-        amb = out_ambiguous[r0:r1]
-        np.greater(res, 1.0, out=amb)
-        amb |= bad
-        k[bad] = 0.0
-        out_order[r0:r1] = k
-
-
 def unwrap_temporal(
     wrapped_phases: np.ndarray | Sequence[np.ndarray],
     periods_px: Sequence[float] | np.ndarray,
@@ -265,9 +197,8 @@ def unwrap_temporal(
     flagged. Pixels whose coarsest phase lies within ``eps`` of the moved cut
     are flagged too (noise may have put them on its wrong side). Without
     ``eps`` the margin is ``pi / 4`` and the cut is not checked. Computed in
-    cycles, in row blocks that fit the cache, with fused OpenCV arithmetic, on
-    all cores (numpy and OpenCV release the GIL); no input is copied into a
-    stack.
+    cycles by one compiled pass over the maps, parallel over rows
+    (``processing/_kernels.py``); no input is copied into a stack.
 
     References
     ----------
@@ -331,30 +262,19 @@ def unwrap_temporal(
     else:
         margin = np.full(ratios.shape, np.pi / 4)
     shape = maps[0].shape
-    m = None if mask is None else _as_mask(mask, shape)
-    H, W = shape
+    m = np.ones(shape, dtype=bool) if mask is None else _as_mask(mask, shape)
     d_cycles = 0.5 * (1.0 - extent / p0)
+    inv_thr = 1.0 / np.maximum((np.pi - margin) * _INV_2PI, 1e-300)
+    cut = 0.0 if eps is None else eps * _INV_2PI
 
     out_phase = np.empty(shape)
     out_order = np.empty(shape, dtype=np.int32)
     ambiguous = np.empty(shape, dtype=bool)
-    block_rows = max(1, _TEMPORAL_BLOCK_PIXELS // max(W, 1))
-    nthreads = min(_n_threads(), max(1, H // block_rows))
-    if H * W < 200_000:
-        nthreads = 1
-    bounds = np.linspace(0, H, nthreads + 1).astype(int)
-    jobs = [range(bounds[j], bounds[j + 1]) for j in range(nthreads) if bounds[j + 1] > bounds[j]]
-    inv_thr = 1.0 / np.maximum((np.pi - margin) * _INV_2PI, 1e-300)
-    cut = 0.0 if eps is None else eps * _INV_2PI
-    args = (maps, ratios, d_cycles, inv_thr, cut, m)
-    outs = (out_phase, out_order, ambiguous)
-    if len(jobs) == 1:
-        _temporal_rows(*args, jobs[0], block_rows, *outs)
-    else:
-        with ThreadPoolExecutor(max_workers=len(jobs)) as ex:
-            futures = [ex.submit(_temporal_rows, *args, r, block_rows, *outs) for r in jobs]
-            for fu in futures:
-                fu.result()
+    from fringescan.processing._kernels import temporal_unwrap_kernel
+
+    temporal_unwrap_kernel(
+        tuple(np.ascontiguousarray(x, dtype=np.float64) for x in maps), m, ratios,
+        float(d_cycles), inv_thr, float(cut), out_phase, out_order, ambiguous)
     return TemporalResult(out_phase, out_order, ambiguous)
 
 
@@ -1151,18 +1071,26 @@ def remove_plane(
     return p - (coef[0] + coef[1] * u + coef[2] * v), coef
 
 
-def subtract_reference(phase: np.ndarray, reference_phase: np.ndarray) -> np.ndarray:
+def subtract_reference(phase: np.ndarray, reference_phase: np.ndarray, *,
+                       rewrap: bool = False) -> np.ndarray:
     """Subtract a reference-plane phase (thesis 3.4 plane removal).
 
     Parameters
     ----------
     phase, reference_phase : (H, W) array
-        Unwrapped phase of the object and of the flat reference (rad).
+        Phase of the object and of the flat reference (rad), both unwrapped or
+        both wrapped.
+    rewrap : bool
+        Wrap the difference to (-pi, pi]. For wrapped inputs this is the
+        reference-plane method's order: subtract, then unwrap the difference
+        once (the carrier is gone, so it has few fringes), rather than unwrap
+        each map with its own unknown ``2 pi`` offset.
 
     Returns
     -------
     ndarray
-        (H, W) float64 ``phase - reference_phase``; NaN where either is NaN.
+        (H, W) float64 ``phase - reference_phase`` (wrapped if ``rewrap``); NaN
+        where either is NaN.
 
     Raises
     ------
@@ -1179,4 +1107,4 @@ def subtract_reference(phase: np.ndarray, reference_phase: np.ndarray) -> np.nda
     r = _as_image(reference_phase, "reference_phase")
     if p.shape != r.shape:
         raise ValueError(f"phase {p.shape} and reference_phase {r.shape} must have the same shape")
-    return p - r
+    return wrap(p - r) if rewrap else p - r

@@ -119,9 +119,9 @@ def test_shipped_graph_chains():
             > graphs["thesis-sculpture"].params("phase")["min_modulation"])
     g = graphs["fft-single"]
     assert [g.node_type(i) for i in g.topological_order()] == [
-        "source.session_view", "phase.fft", "unwrap.floodfill",
-        "source.session_view", "phase.fft", "unwrap.floodfill",
-        "unwrap.subtract_reference", "geometry.height_from_phase"]
+        "source.session_view", "phase.fft", "source.session_view", "phase.fft",
+        "unwrap.subtract_reference", "unwrap.floodfill", "geometry.height_from_phase"]
+    assert g.params("difference")["rewrap"] is True
     assert g.params("reference_source")["reference"] is True
     assert g.params("fft")["period_px"] == 16.0
 
@@ -249,11 +249,15 @@ def test_fft_chain_end_to_end(monkeypatch, tmp_path):
     params = {"L": 1143.0, "D": 610.0, "f0": 1 / 25.2}
     out = g.execute(overrides={"source": {"path": "s", "view": 1},
                                "reference_source": {"path": "s"}, "height": params})
-    diff = out["difference"]["phase"]
-    # flood fill gives each view an arbitrary 2 pi k offset: compare up to one constant
+    assert np.nanmax(np.abs(out["difference"]["phase"])) <= np.pi  # wrapped difference
+    diff = out["unwrap"]["phase"]
     inner = (slice(16, -16), slice(16, -16))  # two carrier periods off the borders
+    # The wrapped difference is unwrapped once from its largest group, the flat
+    # background where the difference is ~0, so no 2 pi k offset remains (unwrapping
+    # object and reference separately would leave an arbitrary one).
     offset = 2 * np.pi * np.round(np.nanmedian((diff - omega)[inner]) / (2 * np.pi))
-    err = np.abs(diff - offset - omega)[inner]
+    assert offset == 0.0
+    err = np.abs(diff - omega)[inner]
     # noise-free: the FFT bias of a smooth bump (local frequency <= 3 / (20 sqrt(e)) rad/px
     # = 1.9 bins against a Butterworth D0 of 8 bins: (1.9 / 8)^8 ~ 1e-5 relative leakage)
     # stays far below 0.05 rad; a wrong lobe, carrier sign or 2 pi error would exceed pi

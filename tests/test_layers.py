@@ -47,9 +47,10 @@ def test_processing_does_not_import_open3d_at_import_time():
     assert out.stdout.strip() == "False", "processing/ must import open3d lazily, inside functions"
 
 
-# What each layer may import from the project (ARCHITECTURE.md; resources/ is data). import-linter cannot
-# check this layout (grimp needs top-level packages; ours are mapped under fringescan
-# by package_dir), so the rule is checked here by walking every import statement.
+# What each layer may import from the project (ARCHITECTURE.md; resources/ is data).
+# import-linter cannot check this layout (grimp needs top-level packages; ours are
+# mapped under fringescan by package_dir), so the rule is checked here by walking
+# every import statement.
 ALLOWED = {
     "processing": {"processing", "resources"},
     "devices": {"processing", "devices", "resources"},
