@@ -91,6 +91,11 @@ def cmd_scan(args: argparse.Namespace) -> int:
                         "config": config.to_dict()})
         except SessionError as exc:
             return _fail(str(exc))
+        if args.reference_plane:
+            # Eq. 2.5 needs L, D and f0; on the virtual rig they are known exactly.
+            session.manifest["reference_plane"] = rig.reference_plane_parameters(
+                float(protocol.periods_px[-1]))
+            session.save_manifest()
 
     views = [("view", v["index"], v["angle_deg"]) for v in session.views]
     if "reference" in session.manifest:
@@ -174,6 +179,17 @@ def cmd_process(args: argparse.Namespace) -> int:
             and "reference" not in session.manifest:
         return _fail(f"graph {gpath.name} needs a reference-plane view; capture one with "
                      "`fringescan scan ... --reference-plane`")
+    ref = session.manifest.get("reference_plane")
+    if ref:
+        for n in graph.node_ids:
+            if graph.node_type(n) == "geometry.height_from_phase":
+                for param, key in (("L", "L_mm"), ("D", "D_mm"), ("f0", "f0_per_mm"),
+                                   ("phase_sign", "phase_sign")):
+                    if key in ref:
+                        graph.set_param(n, param, ref[key])
+    status = _apply_sets(graph, args.set)
+    if status:
+        return status
     t0 = time.time()
     for v in views:
         for n in sources:
@@ -216,14 +232,31 @@ def _parse_value(text: str):
         return text
 
 
-def cmd_run(args: argparse.Namespace) -> int:
-    graph, gpath = _load_graph(args.graph)
-    for item in args.set or []:
+def _apply_sets(graph, items: list[str] | None) -> int:
+    """Apply ``--set NODE.PARAM=VALUE`` overrides; returns an exit status (0: fine)."""
+    for item in items or []:
         if "=" not in item or "." not in item.split("=", 1)[0]:
             return _fail(f"--set expects NODE.PARAM=VALUE, got '{item}'")
         key, value = item.split("=", 1)
         node_id, param = key.split(".", 1)
-        graph.set_param(node_id, param, _parse_value(value))
+        if node_id not in graph.node_ids:
+            return _fail(f"--set names node '{node_id}', which is not in the graph "
+                         f"(nodes: {', '.join(graph.node_ids)})")
+        try:
+            declared = graph.node_class(node_id).param(param)
+        except (KeyError, ValueError):
+            declared = None
+        # Text and choice parameters take the text as typed ("-1" stays "-1").
+        text = declared is not None and declared.type in ("str", "choice")
+        graph.set_param(node_id, param, value if text else _parse_value(value))
+    return 0
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    graph, gpath = _load_graph(args.graph)
+    status = _apply_sets(graph, args.set)
+    if status:
+        return status
     problems = graph.validate()
     if problems:
         return _fail(f"graph {gpath.name} is not valid:\n  " + "\n  ".join(problems))
@@ -312,6 +345,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="built-in graph name or JSON file (default: thesis-sculpture, or "
                         "fft-single for single-frame sessions)")
     p.add_argument("--views", default=None, help="comma-separated view indices (default: all)")
+    p.add_argument("--set", action="append", metavar="NODE.PARAM=VALUE",
+                   help="override a graph parameter, e.g. height.L=1100 (mm); repeatable; "
+                        "see `fringescan nodes` for every parameter and its unit")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_process)
 

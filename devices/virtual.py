@@ -51,7 +51,6 @@ __all__ = [
 #: self-shadows a lit surface.
 SHADOW_EPS_MM = 0.01
 
-_BUILTIN = ("plane", "sphere", "cylinder", "step_gauge", "bunny")
 
 
 # --------------------------------------------------------------------------- config
@@ -461,6 +460,41 @@ class VirtualRig:
     def projector_model(self) -> PinholeModel:
         """The projector's true calibration (a copy); ``(R, t)`` maps camera to projector."""
         return PinholeModel.from_dict(self._projector.to_dict())
+
+    def reference_plane_parameters(self, period_px: float) -> dict:
+        """Eq. 2.5 parameters of this rig for a reference plane at the turntable axis.
+
+        Parameters
+        ----------
+        period_px : float
+            Fringe period in projector pixels (axis "x").
+
+        Returns
+        -------
+        dict
+            ``L_mm`` (camera/projector baseline to the plane, along the camera
+            axis), ``D_mm`` (baseline), ``f0_per_mm`` (fringes per mm on the plane,
+            at the image centre, from the true projector model), ``phase_sign``
+            ("-1": the projector sits on the camera's +x side, so the phase
+            difference object - reference falls as the surface comes closer).
+
+        Notes
+        -----
+        Thesis Eq. 2.5 assumes one fringe frequency ``f0`` over the plane; with
+        the projector 28.6 degrees off axis the period on the plane changes by a
+        few per cent across the field (perspective), which bounds the accuracy
+        of the reference-plane method on this rig.
+        """
+        if not period_px > 0:
+            raise ValueError(f"period_px must be > 0, got {period_px}")
+        L = float(self.config.turntable_axis_point_mm[2])
+        D = float(np.linalg.norm(self._projector.center - self._camera.center))
+        # Projector columns along the plane's x at the image centre, by the true model.
+        x = np.array([[-1.0, 0.0, L], [1.0, 0.0, L]])
+        du = np.diff(self._projector.project(x)[:, 0])[0] / 2.0  # projector px per mm
+        return {"L_mm": L, "D_mm": D, "f0_per_mm": abs(du) / float(period_px),
+                "phase_sign": "-1" if self._projector.center[0] > 0 else "+1",
+                "source": "virtual rig geometry (true parameters)"}
 
     @property
     def angle_deg(self) -> float:

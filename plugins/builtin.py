@@ -47,7 +47,7 @@ __all__ = [
 # 2 % of a 14-bit camera's full scale (16383 counts): below this the fringe
 # contrast is lost in read noise and quantisation (thesis Table 4.2 asks for the
 # full dynamic range without saturation).
-DEFAULT_MIN_MODULATION = 328.0
+DEFAULT_MIN_MODULATION = 0.02  # fraction of the camera full scale (328 counts at 14 bits)
 TWO_PI = 2.0 * np.pi
 
 
@@ -140,14 +140,19 @@ class PhaseSetNode(Node):
     params = (
         Param("axis", "choice", "x", choices=("x", "y"),
               description="fringe axis: x = vertical fringes (projector columns)"),
-        Param("min_modulation", "float", DEFAULT_MIN_MODULATION, range=(0.0, 65535.0),
-              unit="counts", description="least fringe modulation b of a valid pixel"),
+        Param("min_modulation", "float", DEFAULT_MIN_MODULATION, range=(0.0, 1.0),
+              unit="fraction of full scale",
+              description="least fringe modulation b of a valid pixel, as a fraction of the "
+                          "camera's full scale 2**bit_depth - 1 (so one default serves 8- to "
+                          "16-bit cameras)"),
         Param("reject_saturated", "bool", True,
               description="invalidate pixels saturated in any frame"),
         Param("saturation_level", "float", None, range=(0.0, 65535.0), unit="counts",
               optional=True, description="saturation level; default 2**bit_depth - 1"),
         Param("dark_level", "float", None, range=(0.0, 65535.0), unit="counts",
-              optional=True, description="pixels darker than this in every frame are invalid"),
+              optional=True,
+              description="pixels at or below this level in any frame (clipped at black) "
+                          "are invalid"),
     )
 
     def run(self, inputs: dict, params: dict, progress: Progress) -> dict:
@@ -163,6 +168,8 @@ class PhaseSetNode(Node):
         if not keys:
             raise ValueError(f"the frames hold no fringe stacks along axis {axis!r} "
                              f"(stacks: {sorted(frames['stacks'])})")
+        full_scale = float(2 ** int(frames.get("bit_depth") or 16) - 1)
+        min_modulation = params["min_modulation"] * full_scale
         saturation = params["saturation_level"]
         if not params["reject_saturated"]:
             saturation = None
@@ -178,7 +185,7 @@ class PhaseSetNode(Node):
                 result = phase_from_equal_steps(images)
             else:
                 result = phase_from_shifts(images, shifts)
-            ok = validity_mask(images, result.modulation, min_modulation=params["min_modulation"],
+            ok = validity_mask(images, result.modulation, min_modulation=min_modulation,
                                saturation_level=saturation, dark_level=params["dark_level"])
             valid = ok if valid is None else valid & ok
             wrapped.append(result.wrapped_phase)
@@ -278,14 +285,21 @@ class TemporalUnwrapNode(Node):
         mask = ps.get("valid")
         r = unwrap_temporal(ps["wrapped"], ps["periods_px"], extent_px=params["extent_px"],
                             eps=params["eps"], mask=mask)
-        phase = np.asarray(r.unwrapped_phase, dtype=np.float64)
-        ok = np.isfinite(phase) & ~np.asarray(r.ambiguous, dtype=bool)
-        if mask is not None:
-            ok &= mask
-        phase = np.where(ok, phase, np.nan)
-        return {"absolute_phase": {"phase": phase, "period_px": float(ps["periods_px"][-1]),
-                                   "axis": ps["axis"]},
-                "mask": ok}
+        return _absolute_phase_ports(r.unwrapped_phase, r.ambiguous, mask, ps)
+
+
+def _absolute_phase_ports(phase: np.ndarray, ambiguous: np.ndarray | None,
+                          mask: np.ndarray | None, ps: dict) -> dict:
+    """The ``absolute_phase`` and ``mask`` outputs: finite, unambiguous, valid pixels."""
+    phase = np.asarray(phase, dtype=np.float64)
+    ok = np.isfinite(phase)
+    if ambiguous is not None:
+        ok &= ~np.asarray(ambiguous, dtype=bool)
+    if mask is not None:
+        ok &= mask
+    return {"absolute_phase": {"phase": np.where(ok, phase, np.nan),
+                               "period_px": float(ps["periods_px"][-1]), "axis": ps["axis"]},
+            "mask": ok}
 
 
 class FloodfillUnwrapNode(Node):
@@ -399,7 +413,7 @@ class GrayCodeUnwrapNode(Node):
         mask = np.isfinite(coarse)
         if ps.get("valid") is not None:
             mask &= ps["valid"]
-        phase = coarse
+        phase, ambiguous = coarse, None
         if len(ps["periods_px"]) > 1:
             check_cancelled(progress)
             # the code made the coarsest map absolute; as the phase of a virtual period
@@ -409,12 +423,8 @@ class GrayCodeUnwrapNode(Node):
             r = unwrap_temporal([coarse / m, *ps["wrapped"]],
                                 [m * ps["periods_px"][0], *ps["periods_px"]],
                                 extent_px=params["extent_px"], eps=params["eps"], mask=mask)
-            phase = np.asarray(r.unwrapped_phase, dtype=np.float64)
-            mask &= np.isfinite(phase) & ~np.asarray(r.ambiguous, dtype=bool)
-        return {"absolute_phase": {"phase": np.where(mask, phase, np.nan),
-                                   "period_px": float(ps["periods_px"][-1]),
-                                   "axis": ps["axis"]},
-                "mask": mask}
+            phase, ambiguous = r.unwrapped_phase, r.ambiguous
+        return _absolute_phase_ports(phase, ambiguous, mask, ps)
 
 
 class SubtractReferenceNode(Node):
@@ -562,12 +572,16 @@ class HeightFromPhaseNode(Node):
         Param("f0", "float", 1.0 / 25.2, range=(1.0e-6, 1.0e3), unit="fringes/mm",
               description="fringe frequency on the reference plane"),
         Param("linear", "bool", False, description="linear approximation (L >> Z)"),
+        Param("phase_sign", "choice", "+1", choices=("+1", "-1"),
+              description="sign that makes Omega grow towards the camera: -1 when the "
+                          "projector sits on the +u side of the camera (the virtual rig)"),
     )
 
     def run(self, inputs: dict, params: dict, progress: Progress) -> dict:
         from fringescan.processing.geometry import height_from_phase
 
-        h = height_from_phase(inputs["phase"], params["L"], params["D"], params["f0"],
+        omega = inputs["phase"] if params["phase_sign"] == "+1" else -inputs["phase"]
+        h = height_from_phase(omega, params["L"], params["D"], params["f0"],
                               linear=params["linear"])
         return {"height": h}
 
@@ -599,17 +613,9 @@ class WritePlyNode(Node):
     def run(self, inputs: dict, params: dict, progress: Progress) -> dict:
         cloud = inputs["points"]
         if params["path"]:
-            from fringescan.processing.session import write_ply
+            from fringescan.processing.session import write_cloud_ply
 
-            valid = np.asarray(cloud["valid"], dtype=bool) & np.all(
-                np.isfinite(cloud["points"]), axis=-1)
-            normals = cloud.get("normals")
-            if normals is not None:
-                valid &= np.all(np.isfinite(normals), axis=-1)
-            scalars = {k: np.asarray(cloud[k])[valid] for k in ("intensity", "modulation")
-                       if cloud.get(k) is not None}
-            write_ply(params["path"], cloud["points"][valid],
-                      normals=None if normals is None else normals[valid], scalars=scalars)
+            write_cloud_ply(params["path"], cloud)
             return {"path": os.fspath(params["path"])}
         frames = inputs.get("frames") or {}
         session_path = params["session"] or frames.get("session_path", "")

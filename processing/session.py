@@ -336,6 +336,33 @@ def read_ply(path: str | os.PathLike) -> dict[str, np.ndarray]:
     return {name: np.array(data[name]) for name, _ in fields}
 
 
+def write_cloud_ply(path: str | os.PathLike, cloud: dict) -> int:
+    """Write the valid points of an organised cloud as PLY; returns the point count.
+
+    ``cloud`` holds ``points`` (H, W, 3) mm and optionally ``valid`` (H, W),
+    ``normals`` (H, W, 3) and per-pixel scalars ``intensity``, ``modulation``,
+    ``uncertainty`` (H, W). A point is written where it and its normal (if
+    normals are given) are finite and ``valid`` holds; its pixel goes along as
+    ``row`` and ``col`` so the organised cloud can be rebuilt.
+    """
+    pts = np.asarray(cloud["points"])
+    valid = cloud.get("valid")
+    valid = np.ones(pts.shape[:2], bool) if valid is None else np.asarray(valid, bool).copy()
+    valid &= np.all(np.isfinite(pts), axis=-1)
+    normals = cloud.get("normals")
+    if normals is not None:
+        normals = np.asarray(normals)
+        valid &= np.all(np.isfinite(normals), axis=-1)
+    scalars = {k: np.asarray(cloud[k])[valid] for k in ("intensity", "modulation",
+                                                        "uncertainty")
+               if cloud.get(k) is not None}
+    rows, cols = np.nonzero(valid)
+    scalars["row"], scalars["col"] = rows, cols
+    write_ply(path, pts[valid], normals=None if normals is None else normals[valid],
+              scalars=scalars)
+    return int(valid.sum())
+
+
 # --------------------------------------------------------------------------- session
 @dataclass
 class ViewData:
@@ -608,25 +635,10 @@ class Session:
     def write_point_cloud(self, view: int | str, cloud: dict, name: str = "points") -> Path:
         """Write an organised cloud's valid points as ``results/<name>.ply``.
 
-        ``cloud`` holds ``points`` (H, W, 3) and optionally ``valid`` (H, W),
-        ``normals`` (H, W, 3) and per-pixel scalars ``intensity``,
-        ``modulation``, ``uncertainty`` (H, W).
+        See :func:`write_cloud_ply` for what ``cloud`` holds.
         """
-        pts = np.asarray(cloud["points"])
-        valid = np.asarray(cloud.get("valid", np.all(np.isfinite(pts), axis=-1)))
-        valid &= np.all(np.isfinite(pts), axis=-1)
-        normals = cloud.get("normals")
-        if normals is not None:
-            normals = np.asarray(normals)
-            valid &= np.all(np.isfinite(normals), axis=-1)
-        scalars = {k: np.asarray(cloud[k])[valid] for k in ("intensity", "modulation",
-                                                            "uncertainty") if k in cloud}
-        # The pixel of each point, so the organised cloud can be rebuilt from the PLY.
-        rows, cols = np.nonzero(valid)
-        scalars["row"], scalars["col"] = rows, cols
         path = self.results_dir(view) / f"{name}.ply"
-        write_ply(path, pts[valid], normals=None if normals is None else normals[valid],
-                  scalars=scalars)
+        write_cloud_ply(path, cloud)
         v = self._view(view)
         v.setdefault("results", {})[name] = str(path.relative_to(self.root / v["folder"]))
         v["status"] = "processed"

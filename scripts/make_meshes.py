@@ -14,6 +14,10 @@ turntable axis, the object centred vertically on the origin (its base at
 - ``step_gauge``: 300 x 200 x 20 mm base plate whose front face is z = 0, with
   four 60 mm wide steps of 5, 10, 20, 40 mm towards the camera (the leftmost
   60 mm stay at base level).
+- ``dome``: the 400 x 400 mm plane with a spherical cap towards the camera
+  (sphere radius 100 mm, centre 80 mm behind the plane: 20 mm high, 120 mm
+  across, meeting the plane at 37 degrees), a 2.5 mm height-field grid (chord
+  sagitta 2.5^2 / (8 R) = 0.008 mm); the object of the reference-plane tests.
 - ``bunny``: the Stanford bunny (``bun_zipper_res2.ply``, see ATTRIBUTION.txt),
   metres -> mm, scaled by 1.5 (~233 mm wide), turned from its y-up frame into
   the y-down frame by a 180 degree rotation about x (so it faces the camera),
@@ -139,11 +143,30 @@ def bunny(src: pathlib.Path = BUNNY) -> tuple[np.ndarray, np.ndarray]:
     return v, np.asarray(m.triangles)
 
 
+def dome(step: float = 2.5, radius: float = 100.0, depth: float = 80.0,
+         half: float = 200.0) -> tuple[np.ndarray, np.ndarray]:
+    """The plane with a spherical cap of height ``radius - depth`` towards -z."""
+    n = int(round(2 * half / step)) + 1
+    x = np.linspace(-half, half, n)
+    X, Y = np.meshgrid(x, x)
+    r2 = X**2 + Y**2
+    Z = np.where(r2 < radius**2 - depth**2,
+                 -(np.sqrt(np.maximum(radius**2 - r2, 0.0)) - depth), 0.0)
+    v = np.stack([X.ravel(), Y.ravel(), Z.ravel()], axis=1)
+    idx = np.arange(n * n).reshape(n, n)
+    a, b = idx[:-1, :-1].ravel(), idx[:-1, 1:].ravel()
+    c, d = idx[1:, 1:].ravel(), idx[1:, :-1].ravel()
+    # the plane's winding: normals towards -z (the camera)
+    f = np.concatenate([np.stack([a, c, b], axis=1), np.stack([a, d, c], axis=1)])
+    return v, f
+
+
 BUILDERS = {
     "plane": plane,
     "sphere": sphere,
     "cylinder": cylinder,
     "step_gauge": step_gauge,
+    "dome": dome,
     "bunny": bunny,
 }
 

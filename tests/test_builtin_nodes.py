@@ -217,8 +217,9 @@ def test_nodes_are_thin_adapters(fake_session):
     stacks = fake_session.views[0]
     keys = [("x", p) for p in PERIODS]
     results = [phase_mod.phase_from_equal_steps(stacks[k]) for k in keys]
-    # fast-4step asks for 2 x 328 counts; saturation at 2**14 - 1 from the frames' bit depth
-    masks = [phase_mod.validity_mask(stacks[k], r.modulation, min_modulation=656.0,
+    # fast-4step asks for 2 x 0.02 of full scale = 0.04 * 16383 counts at 14 bits;
+    # saturation at 2**14 - 1 from the frames' bit depth
+    masks = [phase_mod.validity_mask(stacks[k], r.modulation, min_modulation=0.04 * 16383,
                                      saturation_level=16383.0)
              for k, r in zip(keys, results, strict=True)]
     valid = masks[0] & masks[1] & masks[2]

@@ -130,3 +130,79 @@ def test_module_entry_points_exist():
     assert (root / "app" / "__main__.py").is_file()
     out = run_cli("--version")
     assert out.returncode == 0 and "fringescan" in out.stdout
+
+
+def _readme_capture(tmp_path, periods=(2048, 32)) -> Path:
+    """The README's worked example: frames from 'other hardware' plus hand-written files.
+
+    The frames come from the virtual rig (a plane), saved as 8-bit PNG under the
+    README's names; calibration.yml and session.json are written as a user would.
+    """
+    from fringescan.devices.virtual import VirtualRig
+    from fringescan.processing.patterns import fringe_patterns
+    from fringescan.processing.session import Calibration, save_calibration
+
+    rig = VirtualRig(mesh="plane", rng=0)
+    root = tmp_path / "my_capture"
+    (root / "view_000" / "frames").mkdir(parents=True)
+    save_calibration(root / "calibration.yml",
+                     Calibration(rig.camera_model(), rig.projector_model()))
+    frames = []
+    for name, period in zip(("coarse", "fine"), periods, strict=True):
+        for k, pattern in enumerate(fringe_patterns(period, 4)):
+            img = (rig.render(pattern) >> 6).astype(np.uint8)  # 14-bit -> 8-bit
+            file = f"frames/{name}_{k}.png"
+            cv2.imwrite(str(root / "view_000" / file), img)
+            frames.append({"kind": "fringe", "file": file, "axis": "x", "period_px": period,
+                           "shift_rad": k * np.pi / 2})
+    manifest = {"format": "fringescan-session", "version": 1,
+                "camera": {"width": 1280, "height": 1024, "bit_depth": 8},
+                "views": [{"index": 0, "angle_deg": 0, "folder": "view_000", "frames": frames}]}
+    (root / "session.json").write_text(json.dumps(manifest, indent=1))
+    return root
+
+
+@pytest.mark.slow
+def test_readme_worked_example_processes(tmp_path):
+    from fringescan.devices.virtual import VirtualRig
+
+    root = _readme_capture(tmp_path)
+    done = run_cli("process", str(root), "--quiet")
+    assert done.returncode == 0, done.stderr
+    ply = read_ply(root / "view_000" / "results" / "points.ply")
+    pts = np.stack([ply["x"], ply["y"], ply["z"]], axis=1).astype(float)
+    truth = VirtualRig(mesh="plane").ground_truth().points[ply["row"].astype(int),
+                                                          ply["col"].astype(int)]
+    d = np.linalg.norm(pts - truth, axis=1)
+    # 8-bit frames: quantisation q = 1 level against b ~ 0.4 * 255 / 2 ~ 50 levels gives a
+    # phase noise ~ sqrt(2/4) * (q / sqrt(12)) / b ~ 0.004 rad at 32 px -> 0.02 px ->
+    # ~0.02 mm, plus the camera noise scaled down by 64: median well under 0.1 mm.
+    assert ply["x"].size > 500_000
+    assert np.median(d) < 0.1
+
+
+def test_period_list_that_cannot_unwrap_is_refused(tmp_path):
+    root = tmp_path / "bad"
+    (root / "view_000" / "frames").mkdir(parents=True)
+    from fringescan.processing.camera import PinholeModel
+    from fringescan.processing.session import Calibration, save_calibration
+
+    cam = PinholeModel.from_fov((64, 48), 100.0)
+    prj = PinholeModel.from_fov((1920, 1080), 2400.0, t=[-600.0, 0, 0])
+    save_calibration(root / "calibration.yml", Calibration(cam, prj))
+    frames = []
+    for period in (512.0, 32.0):  # 512 px holds 3.75 fringes on a 1920 px projector
+        for k in range(4):
+            file = f"frames/p{period:g}_{k}.png"
+            img = np.full((48, 64), 100 + 20 * k, np.uint8)
+            img[:, ::2] += 50
+            cv2.imwrite(str(root / "view_000" / file), img)
+            frames.append({"kind": "fringe", "file": file, "axis": "x", "period_px": period,
+                           "shift_rad": k * np.pi / 2})
+    manifest = {"format": "fringescan-session", "version": 1,
+                "camera": {"width": 64, "height": 48, "bit_depth": 8},
+                "views": [{"index": 0, "folder": "view_000", "frames": frames}]}
+    (root / "session.json").write_text(json.dumps(manifest))
+    out = run_cli("process", str(root), "--quiet")
+    assert out.returncode == 2
+    assert "cannot unwrap" in out.stderr and "Traceback" not in out.stderr

@@ -108,3 +108,40 @@ def test_bunny_against_ground_truth(tmp_path):
         assert rms < 0.2
         assert np.median(d) < 0.1
         assert coverage > 0.9
+
+
+def test_single_frame_fft_reference_plane_dome(tmp_path):
+    """One 16 px frame per view, FFT phase, flood fill, Eq. 2.5 (the road-inspection mode).
+
+    The dome is a 20 mm spherical cap on the 400 mm plane; the reference is the bare
+    plane. Eq. 2.5 takes one fringe frequency f0 for the whole plane, but with the
+    projector 28.6 degrees off axis the period on the plane varies by perspective:
+    over the cap's +-60 mm, by ~60 sin(28.6 deg) / 1253 = 2.3 %, so heights carry a
+    few per cent of scale error, and the FFT's band-pass smooths the cap's rim (a
+    slope break). Bounds: median relative error within 2 % over the cap (> 5 mm),
+    RMS below 0.5 mm (2.5 % of the height), the flat plane within 0.3 mm RMS.
+    """
+    out = tmp_path / "dome"
+    assert main(["scan", str(out), "--object", "dome", "--views", "1", "--protocol",
+                 "fft-single", "--reference-plane", "--quiet"]) == 0
+    assert main(["process", str(out), "--quiet"]) == 0
+    import cv2
+
+    height = cv2.imread(str(out / "view_000" / "results" / "height_height.tiff"),
+                        cv2.IMREAD_UNCHANGED).astype(np.float64)
+    gt = VirtualRig(mesh="dome").ground_truth()
+    truth = 1100.0 - gt.depth  # the plane is at the turntable axis, z = 1100 mm
+    ok = gt.mask & np.isfinite(height)
+    cap = ok & (truth > 5.0)
+    flat = ok & (truth < 1e-6)
+    err = height - truth
+    rms_cap = float(np.sqrt(np.mean(err[cap] ** 2)))
+    rel = float(np.median(err[cap] / truth[cap]))
+    rms_flat = float(np.sqrt(np.mean(err[flat] ** 2)))
+    print(f"\nFFT dome: cap RMS {rms_cap:.3f} mm, median relative {100 * rel:+.2f} %, "
+          f"apex {np.nanmax(height[cap]):.2f} mm (truth 20.00), flat RMS {rms_flat:.3f} mm, "
+          f"{cap.sum()} cap pixels")
+    assert cap.sum() > 50_000
+    assert abs(rel) < 0.02
+    assert rms_cap < 0.5
+    assert rms_flat < 0.3
