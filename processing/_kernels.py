@@ -10,8 +10,13 @@ the 7 ms it takes merely to read the 94 MB of input on this machine
 
 from __future__ import annotations
 
+import numba
 import numpy as np
 from numba import njit, prange
+
+# OpenMP first: it is safe to call from several threads (a GUI worker and the main
+# thread), and it avoids the warning numba gives for an older TBB on the machine.
+numba.config.THREADING_LAYER_PRIORITY = ["omp", "tbb", "workqueue"]
 
 _TWO_PI = 2.0 * np.pi
 _INV_2PI = 1.0 / _TWO_PI

@@ -14,3 +14,13 @@ else
 fi
 fringescan process "$OUT"
 echo "demo: point clouds are in $OUT/view_*/results/points.ply"
+# A picture of the result: the views placed by the turntable (needs a display: Xvfb if none).
+if [ -z "${DISPLAY:-}" ] && command -v Xvfb >/dev/null; then
+  Xvfb :97 -screen 0 1600x1000x24 -nolisten tcp >/dev/null 2>&1 &
+  XVFB_PID=$!
+  trap 'kill $XVFB_PID 2>/dev/null || true' EXIT
+  export DISPLAY=:97
+  sleep 1
+fi
+python scripts/render_preview.py "$OUT" "$OUT/preview.png" \
+  || echo "demo: the preview picture could not be rendered (the point clouds are fine)"
