@@ -27,17 +27,22 @@ __all__ = [
     "NODES",
     "CleanCloudNode",
     "FFTPhaseNode",
+    "FrameStatisticsNode",
     "FloodfillUnwrapNode",
     "GrayCodeUnwrapNode",
     "HeightFromPhaseNode",
     "PhaseSetNode",
+    "PlaneFitNode",
+    "ProfileNode",
     "ProjectorCoordinateNode",
     "QualityGuidedUnwrapNode",
     "RemovePlaneNode",
     "SessionViewNode",
+    "SphereFitNode",
     "SubtractReferenceNode",
     "TemporalUnwrapNode",
     "TriangulateNode",
+    "VirtualCaptureNode",
     "WritePlyNode",
     "builtin_graphs",
     "open_session",
@@ -103,22 +108,84 @@ class SessionViewNode(Node):
         check_cancelled(progress)
         view = "reference" if params["reference"] else params["view"]
         data = session.load_view(view)
-        frames = {
-            "view": view,
-            "session_path": os.fspath(params["path"]),
-            "stacks": data.stacks,
-            "shifts": data.shifts,
-            "white": data.white,
-            "black": data.black,
-            "gray": data.gray,
-            "gray_axis": getattr(data, "gray_axis", None),
-            "bit_depth": getattr(data, "bit_depth", None),
-            "angle_deg": float(data.angle_deg),
-            "content_hash": str(data.content_hash),
-        }
         cal = session.calibration
-        return {"frames": frames,
+        return {"frames": _frames_port(data, view, os.fspath(params["path"])),
                 "calibration": {"camera": cal.camera, "projector": cal.projector}}
+
+
+def _frames_port(data: Any, view: Any, session_path: str | None) -> dict:
+    """The ``frames`` port value of a view (a :class:`~fringescan.processing.session.ViewData`)."""
+    return {
+        "view": view,
+        "session_path": session_path,
+        "stacks": data.stacks,
+        "shifts": data.shifts,
+        "white": data.white,
+        "black": data.black,
+        "gray": data.gray,
+        "gray_axis": getattr(data, "gray_axis", None),
+        "bit_depth": getattr(data, "bit_depth", None),
+        "angle_deg": float(data.angle_deg),
+        "content_hash": str(data.content_hash),
+    }
+
+
+class VirtualCaptureNode(Node):
+    """Capture one view with the virtual rig, through the Camera/Projector/Turntable devices."""
+
+    type_name = "device.virtual_capture"
+    version = 1
+    category = "device"
+    description = ("Show a protocol's patterns on the virtual projector and grab each with the "
+                   "virtual camera at a turntable angle; the rig's true calibration comes along.")
+    outputs = (
+        Port("frames", "frames", "the captured fringe stacks, Gray-code and white/black frames"),
+        Port("calibration", "calibration", "the rig's true camera and projector models"),
+    )
+    params = (
+        Param("object", "str", "bunny",
+              description="built-in mesh (bunny, plane, sphere, cylinder, step_gauge, dome) or "
+                          "a mesh file in mm"),
+        Param("protocol", "str", "demo", description="pattern protocol (fringescan protocols)"),
+        Param("angle_deg", "float", 0.0, range=(-3600.0, 3600.0), unit="deg",
+              description="turntable angle"),
+        Param("binning", "choice", "1", choices=("1", "2", "4"),
+              description="camera binning: 1280x1024 divided by this (faster previews)"),
+        Param("seed", "int", 0, range=(0, 2**31 - 1), description="camera noise seed"),
+    )
+    cacheable = False  # a device: every run captures anew
+
+    def run(self, inputs: dict, params: dict, progress: Progress) -> dict:
+        from fringescan.devices.virtual import RigConfig, open_virtual_rig
+        from fringescan.processing.patterns import get_protocol
+        from fringescan.processing.session import frame_spec_dict, group_frames
+
+        protocol = get_protocol(params["protocol"])
+        b = int(params["binning"])
+        base = RigConfig()
+        config = RigConfig(camera_size=(base.camera_size[0] // b, base.camera_size[1] // b),
+                           camera_f_px=base.camera_f_px / b, projector_bits=protocol.bit_depth)
+        camera, projector, turntable = open_virtual_rig(params["object"], config,
+                                                        rng=params["seed"])
+        try:
+            turntable.rotate_to(params["angle_deg"])
+            specs = protocol.frames()
+            size = projector.resolution
+            images = []
+            for i, spec in enumerate(specs):
+                check_cancelled(progress)
+                projector.show(protocol.pattern(spec, size=size))
+                images.append(camera.grab().image)
+                progress.update((i + 1) / len(specs), f"frame {i + 1}/{len(specs)}")
+            data = group_frames([frame_spec_dict(sp) for sp in specs], images,
+                                angle_deg=params["angle_deg"], bit_depth=config.camera_bits)
+            rig = camera.rig
+            return {"frames": _frames_port(data, 0, None),
+                    "calibration": {"camera": rig.camera_model(),
+                                    "projector": rig.projector_model()}}
+        finally:
+            for dev in (camera, projector, turntable):
+                dev.close()
 
 
 # --------------------------------------------------------------------------- phase
@@ -586,6 +653,108 @@ class HeightFromPhaseNode(Node):
         return {"height": h}
 
 
+# --------------------------------------------------------------------------- analysis
+class FrameStatisticsNode(Node):
+    """Histogram and saturation of the raw frames (check before every measurement)."""
+
+    type_name = "analysis.frame_statistics"
+    version = 1
+    category = "analysis"
+    description = ("Histogram of the brightest fringe frame and the saturated fraction of "
+                   "every frame (thesis Table 4.2: use the full range, never saturate).")
+    inputs = (Port("frames", "frames", "a view's frames"),)
+    outputs = (Port("report", "report", "counts, edges, saturated fractions, dynamic range"),)
+    params = (Param("bins", "int", 256, range=(2, 65536), unit="bins",
+                    description="histogram bins over the camera code range"),)
+
+    def run(self, inputs: dict, params: dict, progress: Progress) -> dict:
+        from fringescan.processing.analysis import histogram, saturated_fraction
+
+        frames = inputs["frames"]
+        bits = int(frames.get("bit_depth") or 16)
+        stacks = [st for st in frames["stacks"].values()]
+        if not stacks:
+            raise ValueError("the frames hold no fringe images")
+        all_frames = np.concatenate(stacks)
+        sat = [saturated_fraction(f, bit_depth=bits) for f in all_frames]
+        brightest = all_frames[int(np.argmax(all_frames.reshape(len(all_frames), -1)
+                                             .mean(axis=1)))]
+        counts, edges = histogram(brightest, bit_depth=bits, bins=params["bins"])
+        return {"report": {"histogram_counts": counts, "histogram_edges": edges,
+                           "saturated_fraction_max": float(max(sat)),
+                           "saturated_fraction_per_frame": np.asarray(sat),
+                           "used_range": float(np.percentile(brightest, 99.9) / (2**bits - 1)),
+                           "bit_depth": bits}}
+
+
+class PlaneFitNode(Node):
+    """Flatness of a measured plane (form deviation)."""
+
+    type_name = "analysis.plane_fit"
+    version = 1
+    category = "analysis"
+    description = "Total least-squares plane: RMS residual and flatness (max - min), mm."
+    inputs = (Port("points", "points", "organised cloud"),)
+    outputs = (Port("report", "report", "normal, offset, rms, flatness (mm)"),)
+
+    def run(self, inputs: dict, params: dict, progress: Progress) -> dict:
+        from fringescan.processing.analysis import fit_plane
+
+        fit = fit_plane(_valid_points(inputs["points"]))
+        return {"report": {"normal": fit.normal, "offset_mm": float(fit.offset),
+                           "rms_mm": float(fit.rms), "flatness_mm": float(fit.flatness)}}
+
+
+class SphereFitNode(Node):
+    """Diameter and form of a measured sphere."""
+
+    type_name = "analysis.sphere_fit"
+    version = 1
+    category = "analysis"
+    description = "Geometric least-squares sphere: centre, diameter and RMS residual, mm."
+    inputs = (Port("points", "points", "organised cloud"),)
+    outputs = (Port("report", "report", "centre, diameter, rms (mm)"),)
+
+    def run(self, inputs: dict, params: dict, progress: Progress) -> dict:
+        from fringescan.processing.analysis import fit_sphere
+
+        fit = fit_sphere(_valid_points(inputs["points"]))
+        return {"report": {"center_mm": fit.center, "diameter_mm": 2.0 * float(fit.radius),
+                           "rms_mm": float(fit.rms)}}
+
+
+class ProfileNode(Node):
+    """A cross-section of a map and its 1D noise spectrum (thesis Fig. 4.9)."""
+
+    type_name = "analysis.profile"
+    version = 1
+    category = "analysis"
+    description = "Line profile of a phase or height map between two pixels, and its spectrum."
+    inputs = (Port("map", "any", "(H, W) map: phase (rad), height (mm) or image"),)
+    outputs = (Port("report", "report", "distance (px), values, frequency, amplitude"),)
+    params = (
+        Param("start", "list[float]", [0.0, 0.0], unit="px", description="start (u, v)"),
+        Param("end", "list[float]", [100.0, 0.0], unit="px", description="end (u, v)"),
+    )
+
+    def run(self, inputs: dict, params: dict, progress: Progress) -> dict:
+        from fringescan.processing.analysis import line_profile, noise_spectrum
+
+        image = np.asarray(inputs["map"], dtype=np.float64)
+        if image.ndim != 2:
+            raise ValueError(f"analysis.profile needs an (H, W) map, got shape {image.shape}")
+        dist, values = line_profile(image, tuple(params["start"]), tuple(params["end"]))
+        freq, amp = noise_spectrum(values)
+        return {"report": {"distance_px": dist, "values": values, "frequency_per_px": freq,
+                           "amplitude": amp}}
+
+
+def _valid_points(cloud: dict) -> np.ndarray:
+    pts = np.asarray(cloud["points"])
+    valid = np.asarray(cloud.get("valid", np.ones(pts.shape[:2], bool)), bool)
+    return pts[valid & np.all(np.isfinite(pts), axis=-1)]
+
+
 # --------------------------------------------------------------------------- output
 class WritePlyNode(Node):
     """Write the valid points of an organised cloud as binary PLY."""
@@ -630,6 +799,11 @@ class WritePlyNode(Node):
 
 NODES: list[type[Node]] = [
     SessionViewNode,
+    VirtualCaptureNode,
+    FrameStatisticsNode,
+    PlaneFitNode,
+    SphereFitNode,
+    ProfileNode,
     PhaseSetNode,
     FFTPhaseNode,
     TemporalUnwrapNode,

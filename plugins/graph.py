@@ -121,6 +121,7 @@ PORT_TYPES: dict[str, str] = {
     "calibration": "dict: camera, projector PinholeModel",
     "height": "(H, W) float64 height, mm",
     "path": "str, a file-system path",
+    "report": "dict of named figures and arrays (statistics, fits, profiles) for display",
     "any": "anything",
 }
 

@@ -388,6 +388,57 @@ class ViewData:
         return {a: sorted(v, reverse=True) for a, v in out.items()}
 
 
+def group_frames(specs: list[dict], images: list[np.ndarray], *, index: int | str = 0,
+                 angle_deg: float = 0.0, bit_depth: int = 16) -> ViewData:
+    """Group a view's frames by kind for the phase algorithms.
+
+    Parameters
+    ----------
+    specs : list of dict
+        One manifest frame entry per image (``kind``, ``axis``, ``period_px``,
+        ``shift_rad``, ``bit``, optionally ``file``), in capture order.
+    images : list of (H, W) arrays
+        The frames, same order.
+    index, angle_deg, bit_depth
+        Stored in the result (view index, turntable angle in degrees, camera bits).
+
+    Returns
+    -------
+    ViewData
+        Fringe stacks keyed by ``(axis, period_px)`` in capture order with their
+        shifts, the Gray-code stack sorted by bit (MSB first), white and black,
+        and a content hash of the frames (so caches key on content, not paths).
+    """
+    if len(specs) != len(images):
+        raise ValueError(f"{len(specs)} frame descriptions for {len(images)} images")
+    h = hashlib.sha256()
+    groups: dict[tuple[str, float], list[tuple[float, np.ndarray]]] = {}
+    gray: list[tuple[int, np.ndarray]] = []
+    gray_axis = None
+    white = black = None
+    for f, img in zip(specs, images, strict=True):
+        h.update(str(f.get("file", f.get("kind"))).encode())
+        h.update(np.ascontiguousarray(img).tobytes())
+        imgf = np.asarray(img, dtype=np.float64)
+        kind = f["kind"]
+        if kind == "fringe":
+            key = (f["axis"], float(f["period_px"]))
+            groups.setdefault(key, []).append((float(f["shift_rad"]), imgf))
+        elif kind == "gray":
+            gray.append((int(f["bit"]), imgf))
+            gray_axis = f["axis"]
+        elif kind == "white":
+            white = imgf
+        elif kind == "black":
+            black = imgf
+    stacks = {k: np.stack([im for _, im in g]) for k, g in groups.items()}
+    shifts = {k: np.array([s for s, _ in g]) for k, g in groups.items()}
+    gray_stack = np.stack([im for _, im in sorted(gray, key=lambda t: t[0])]) if gray else None
+    return ViewData(index=index, angle_deg=float(angle_deg), stacks=stacks, shifts=shifts,
+                    white=white, black=black, gray=gray_stack, gray_axis=gray_axis,
+                    bit_depth=int(bit_depth), content_hash=h.hexdigest())
+
+
 def _frame_name(i: int, spec: dict) -> str:
     kind = spec["kind"]
     if kind == "fringe":
@@ -434,7 +485,7 @@ class Session:
         if (root / MANIFEST).exists() and not exist_ok:
             raise SessionError(f"{root} already holds a session (use resume or another folder)")
         root.mkdir(parents=True, exist_ok=True)
-        frames = [_spec_to_dict(s) for s in protocol.frames()]
+        frames = [frame_spec_dict(s) for s in protocol.frames()]
         views = []
         for i, a in enumerate(angles_deg):
             folder = f"view_{i:03d}"
@@ -598,38 +649,17 @@ class Session:
                                f"({names}{more}); rescan it or resume the capture")
         cam = self.manifest["camera"]
         shape = (int(cam["height"]), int(cam["width"]))
-        h = hashlib.sha256()
-        groups: dict[tuple[str, float], list[tuple[float, np.ndarray]]] = {}
-        gray: list[tuple[int, np.ndarray]] = []
-        gray_axis = None
-        white = black = None
+        images = []
         for f in v["frames"]:
             p = self.root / v["folder"] / f["file"]
             img = read_image(p)
             if img.shape != shape:
                 raise SessionError(f"{p} is {img.shape[1]}x{img.shape[0]}, "
                                    f"the manifest says {shape[1]}x{shape[0]}")
-            h.update(f["file"].encode())
-            h.update(img.tobytes())
-            imgf = img.astype(np.float64)
-            kind = f["kind"]
-            if kind == "fringe":
-                key = (f["axis"], float(f["period_px"]))
-                groups.setdefault(key, []).append((float(f["shift_rad"]), imgf))
-            elif kind == "gray":
-                gray.append((int(f["bit"]), imgf))
-                gray_axis = f["axis"]
-            elif kind == "white":
-                white = imgf
-            elif kind == "black":
-                black = imgf
-        stacks = {k: np.stack([im for _, im in g]) for k, g in groups.items()}
-        shifts = {k: np.array([s for s, _ in g]) for k, g in groups.items()}
-        gray_stack = np.stack([im for _, im in sorted(gray, key=lambda t: t[0])]) if gray else None
-        return ViewData(index=v["index"], angle_deg=float(v.get("angle_deg", 0.0)),
-                        stacks=stacks, shifts=shifts, white=white, black=black,
-                        gray=gray_stack, gray_axis=gray_axis,
-                        bit_depth=self.camera_bit_depth, content_hash=h.hexdigest())
+            images.append(img)
+        return group_frames(v["frames"], images, index=v["index"],
+                            angle_deg=float(v.get("angle_deg", 0.0)),
+                            bit_depth=self.camera_bit_depth)
 
     # ---------------------------------------------------------------- results
     def write_point_cloud(self, view: int | str, cloud: dict, name: str = "points") -> Path:
@@ -652,7 +682,8 @@ class Session:
         return path
 
 
-def _spec_to_dict(spec) -> dict:
+def frame_spec_dict(spec) -> dict:
+    """A :class:`~fringescan.processing.patterns.FrameSpec` as a manifest frame entry."""
     d = {"kind": spec.kind, "axis": spec.axis,
          "period_px": None if spec.period_px is None else float(spec.period_px),
          "step": int(spec.step),

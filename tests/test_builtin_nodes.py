@@ -134,7 +134,7 @@ def test_builtin_entry_point_registers_every_node():
         assert reg.origin(cls.type_name) == "builtin"
         for p in cls.params:  # every numeric parameter declares its unit
             if p.type in ("float", "int") and p.name not in ("view", "frame", "order",
-                                                             "iterations"):
+                                                             "iterations", "seed"):
                 assert p.unit, f"{cls.type_name}.{p.name} has no unit"
 
 
