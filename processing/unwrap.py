@@ -636,38 +636,44 @@ def unwrap_floodfill(
 
 
 def _refill(out: np.ndarray, w: np.ndarray, todo: np.ndarray, threshold: float) -> np.ndarray:
-    """Fill ``todo`` pixels from their unwrapped 4-neighbours, in place; returns the kept mask."""
-    todo = todo.copy()
+    """Fill ``todo`` pixels from their unwrapped 4-neighbours, in place; returns the kept mask.
+
+    Works on the flat indices of the pixels still to fill (about 1 % of the image), so
+    each pass costs in proportion to them, not to the image.
+    """
     H, W = out.shape
+    flat_out = out.ravel()
+    flat_w = w.ravel()
+    idx = np.flatnonzero(todo)
     # Each pass fills one ring of pixels around the unwrapped ones; discarded groups are
     # small (< g pixels), so a few passes suffice. The bound keeps pathological input cheap.
     for _ in range(64):
-        if not todo.any():
+        if idx.size == 0:
             break
-        have = np.isfinite(out)
-        vals = np.where(have, out, 0.0)
-        total = np.zeros((H, W))
-        count = np.zeros((H, W))
-        for dst, src in (((slice(1, None), slice(None)), (slice(None, -1), slice(None))),
-                         ((slice(None, -1), slice(None)), (slice(1, None), slice(None))),
-                         ((slice(None), slice(1, None)), (slice(None), slice(None, -1))),
-                         ((slice(None), slice(None, -1)), (slice(None), slice(1, None)))):
-            total[dst] += vals[src]
-            count[dst] += have[src]
-        cand = todo & (count > 0)
+        row, col = np.divmod(idx, W)
+        total = np.zeros(idx.size)
+        count = np.zeros(idx.size)
+        for step, inside in ((-W, row > 0), (W, row < H - 1), (-1, col > 0), (1, col < W - 1)):
+            nb = np.where(inside, idx + step, idx)
+            vals = flat_out[nb]
+            have = inside & np.isfinite(vals)
+            total += np.where(have, vals, 0.0)
+            count += have
+        cand = count > 0
         if not cand.any():
             break
         ref = total[cand] / count[cand]
-        x = w[cand] + TWO_PI * np.rint((ref - w[cand]) * _INV_2PI)
+        wc = flat_w[idx[cand]]
+        x = wc + TWO_PI * np.rint((ref - wc) * _INV_2PI)
         ok = np.abs(x - ref) < threshold
         if not ok.any():
             break
-        rows, cols = np.nonzero(cand)
-        rows, cols = rows[ok], cols[ok]
-        out[rows, cols] = x[ok]
-        todo[rows, cols] = False
+        filled = idx[cand][ok]
+        flat_out[filled] = x[ok]
+        keep = np.ones(idx.size, bool)
+        keep[np.flatnonzero(cand)[ok]] = False
+        idx = idx[keep]
     return np.isfinite(out)
-
 
 def _reliability(w: np.ndarray) -> np.ndarray:
     """Herraez et al. (2002) reliability 1/D from wrapped second differences (NaN = invalid)."""
