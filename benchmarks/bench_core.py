@@ -22,15 +22,27 @@ import numpy as np
 H, W = 1024, 1280
 
 
-def timeit(fn, repeat: int) -> float:
-    """Median wall time of ``fn()`` in milliseconds (after one warm-up call)."""
+class Timing(float):
+    """Median wall time in ms (the float value), with the best run as ``.best``."""
+
+    best: float
+
+
+def timeit(fn, repeat: int) -> Timing:
+    """Median and best wall time of ``fn()`` in milliseconds (after one warm-up call).
+
+    This machine is a shared VM whose speed drifts by up to ~1.5x between minutes, so
+    both are printed: the best run is what the code can do, the median what it did.
+    """
     fn()
     times = []
     for _ in range(repeat):
         t0 = time.perf_counter()
         fn()
         times.append(time.perf_counter() - t0)
-    return 1000.0 * float(np.median(times))
+    t = Timing(1000.0 * float(np.median(times)))
+    t.best = 1000.0 * float(np.min(times))
+    return t
 
 
 def scene(rng: np.random.Generator) -> np.ndarray:
@@ -148,9 +160,9 @@ def main() -> None:
                  f"correct {correct_fraction(cvu.astype(np.float64), truth, mask):.5f}"))
 
     width = max(len(r[0]) for r in rows)
-    print(f"{'operation'.ljust(width)}  {'ms':>9}  notes")
+    print(f"{'operation'.ljust(width)}  {'median ms':>9}  {'best ms':>8}  notes")
     for name, ms, note in rows:
-        print(f"{name.ljust(width)}  {ms:9.1f}  {note}")
+        print(f"{name.ljust(width)}  {ms:9.1f}  {ms.best:8.1f}  {note}")
 
 
 if __name__ == "__main__":

@@ -24,6 +24,7 @@ import os
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any, NamedTuple
 
+import cv2
 import numpy as np
 import scipy.fft
 
@@ -115,13 +116,11 @@ def _apply_weights(stack: np.ndarray, weights: np.ndarray) -> PhaseResult:
         np.matmul(weights, x, out=out)
         sin_part, cos_part = out[0], out[1]
         # "+ 0.0" turns -0.0 into +0.0, so atan2 never returns -pi: range (-pi, pi].
-        phase = np.add(sin_part, 0.0)
-        np.arctan2(phase, cos_part, out=phase)
-        np.multiply(sin_part, sin_part, out=sin_part)
-        np.multiply(cos_part, cos_part, out=cos_part)
-        np.add(cos_part, sin_part, out=cos_part)
-        np.sqrt(cos_part, out=cos_part)
-        sin_part[:] = phase
+        np.add(sin_part, 0.0, out=sin_part)
+        # cv2.magnitude is the exact sqrt(S^2 + C^2) in one pass (np.hypot is 5x slower).
+        magnitude = cv2.magnitude(sin_part, cos_part)
+        np.arctan2(sin_part, cos_part, out=sin_part)
+        cos_part[:] = magnitude.ravel()
 
     workers = min(2, os.cpu_count() or 1)
     if workers > 1 and height * width >= _PARALLEL_MIN_PIXELS and len(bounds) > 1:
