@@ -7,7 +7,7 @@ cd "$(dirname "$0")/.."
 
 # open3d needs libusb and libgomp; VTK and Qt need libGL/EGL, fontconfig and the xcb libraries;
 # the GUI tests need Xvfb.
-APT_PACKAGES="libusb-1.0-0 libgomp1 libgl1 libegl1 libglib2.0-0 libfontconfig1 libdbus-1-3 \
+APT_PACKAGES="libusb-1.0-0 libgomp1 libgl1 libegl1 libgl1-mesa-dri libegl-mesa0 libglib2.0-0 libfontconfig1 libdbus-1-3 \
 libxkbcommon0 libxkbcommon-x11-0 libxcb-cursor0 libxcb-icccm4 libxcb-image0 libxcb-keysyms1 \
 libxcb-randr0 libxcb-render-util0 libxcb-shape0 libxcb-xinerama0 libxcb-xkb1 xvfb xauth"
 missing=""
