@@ -362,6 +362,10 @@ def build_parser() -> argparse.ArgumentParser:
     n.set_defaults(func=cmd_nodes)
     pr = sub.add_parser("protocols", help="list the built-in pattern protocols")
     pr.set_defaults(func=cmd_protocols)
+
+    from fringescan.app import cli_calibrate
+
+    cli_calibrate.add_commands(sub)
     return ap
 
 

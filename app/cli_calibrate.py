@@ -1,0 +1,492 @@
+"""``fringescan calibrate ...``: camera, stereo, projector-camera and gamma calibration.
+
+:func:`add_commands` adds the ``calibrate`` command with its sub-commands to
+the main parser (``app/cli.py`` calls ``cli_calibrate.add_commands(sub)``).
+Every sub-command prints one clear line ``fringescan: error: ...`` and returns
+exit status 2 for bad input, never a traceback.
+
+Examples
+--------
+>>> import argparse
+>>> ap = argparse.ArgumentParser(prog="fringescan")
+>>> add_commands(ap.add_subparsers(dest="command"))
+>>> args = ap.parse_args(["calibrate", "camera", "a.png", "--board", "9x6", "--square-mm", "25"])
+>>> args.board, args.square_mm
+('9x6', 25.0)
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Callable
+from pathlib import Path
+
+EXIT_USAGE = 2
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp", ".pgm")
+
+__all__ = ["add_commands", "cmd_acceptance", "cmd_camera", "cmd_stereo", "cmd_procam",
+           "cmd_check", "cmd_gamma", "cmd_virtual"]
+
+
+def _fail(msg: str) -> int:
+    print(f"fringescan: error: {msg}", file=sys.stderr)
+    return EXIT_USAGE
+
+
+def _guard(fn: Callable[[argparse.Namespace], int]) -> Callable[[argparse.Namespace], int]:
+    """Run a command; turn bad-input errors into one line and exit status 2."""
+
+    def run(args: argparse.Namespace) -> int:
+        import cv2
+
+        try:
+            return int(fn(args) or 0)
+        except (ValueError, OSError, cv2.error) as exc:  # SessionError is a ValueError
+            text = str(exc).strip().splitlines()
+            return _fail(text[0] if text else type(exc).__name__)
+
+    run.__name__ = fn.__name__
+    run.__doc__ = fn.__doc__
+    return run
+
+
+def _size(text: str, what: str) -> tuple[int, int]:
+    try:
+        a, b = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise ValueError(f"{what} must look like COLSxROWS (e.g. 9x6), got {text!r}") from None
+    if a < 1 or b < 1:
+        raise ValueError(f"{what} must be positive, got {text!r}")
+    return a, b
+
+
+def _board(args: argparse.Namespace):
+    from fringescan.processing.calibration import Board
+
+    return Board(_size(args.board, "--board"), args.square_mm, kind=args.kind)
+
+
+def _read_images(paths: list[str]) -> tuple[list, list[str]]:
+    from fringescan.processing.session import read_image
+
+    files: list[Path] = []
+    for p in paths:
+        q = Path(p)
+        if q.is_dir():
+            files += sorted(f for f in q.iterdir() if f.suffix.lower() in IMAGE_SUFFIXES)
+        else:
+            files.append(q)
+    if not files:
+        raise ValueError("no images given (pass image files or folders of images)")
+    return [read_image(f) for f in files], [f.name for f in files]
+
+
+def _detect_kwargs(args: argparse.Namespace) -> dict:
+    return {"refine": not args.no_subpix, "subpix_eps": args.subpix_eps}
+
+
+# --------------------------------------------------------------------------- camera
+def cmd_camera(args: argparse.Namespace) -> int:
+    """Calibrate one camera from board images."""
+    import cv2
+
+    from fringescan.processing.calibration import (
+        calibrate_camera_from_images,
+        write_camera_calibration,
+    )
+
+    board = _board(args)
+    images, names = _read_images(args.images)
+    flags = cv2.CALIB_FIX_ASPECT_RATIO if args.fix_aspect_ratio else 0
+    cal, dets = calibrate_camera_from_images(images, board, names=names, flags=flags,
+                                             **_detect_kwargs(args))
+    print(f"board found in {len(cal.names)} of {len(dets)} images")
+    print(cal.summary())
+    if args.per_view:
+        for n, r in zip(cal.names, cal.per_view_rms, strict=True):
+            print(f"  {n}: {r:.3f} px")
+    if args.output:
+        write_camera_calibration(args.output, cal, board=board)
+        print(f"wrote {args.output}")
+    return 0
+
+
+def cmd_stereo(args: argparse.Namespace) -> int:
+    """Calibrate two cameras and their relative pose from image pairs."""
+    import cv2
+
+    from fringescan.processing.calibration import calibrate_camera_from_images, calibrate_stereo
+
+    board = _board(args)
+    left, ln = _read_images(args.left)
+    right, rn = _read_images(args.right)
+    if len(left) != len(right):
+        raise ValueError(f"{len(left)} left images but {len(right)} right images; give pairs")
+    flags = cv2.CALIB_FIX_ASPECT_RATIO if args.fix_aspect_ratio else 0
+    kw = _detect_kwargs(args)
+    c1, d1 = calibrate_camera_from_images(left, board, names=ln, flags=flags, **kw)
+    c2, d2 = calibrate_camera_from_images(right, board, names=rn, flags=flags, **kw)
+    pairs = [(a, b) for a, b in zip(d1, d2, strict=True) if a.found and b.found]
+    for a, b in zip(d1, d2, strict=True):
+        if not (a.found and b.found):
+            print(f"pair {a.name} / {b.name} left out: {a.reason or b.reason}")
+    st = calibrate_stereo([board.object_points()] * len(pairs), [a.corners for a, _ in pairs],
+                          [b.corners for _, b in pairs], c1, c2,
+                          names=[a.name for a, _ in pairs])
+    print(f"left: RMS {c1.rms:.3f} px, right: RMS {c2.rms:.3f} px")
+    print(f"stereo: {len(pairs)} pairs, RMS {st.rms:.3f} px, baseline {st.baseline_mm:.2f} mm, "
+          f"T = ({st.T[0]:.2f}, {st.T[1]:.2f}, {st.T[2]:.2f}) mm")
+    return 0
+
+
+# --------------------------------------------------------------------------- procam
+def _procam_views(args: argparse.Namespace, board) -> tuple[list, tuple, tuple]:
+    import numpy as np
+
+    from fringescan.processing.calibration import decode_gray_code_pairs, make_procam_view
+
+    wp, hp = _size(args.projector, "--projector")
+    ncb, nrb = int(np.ceil(np.log2(wp))), int(np.ceil(np.log2(hp)))
+    need = 2 * (ncb + nrb) + 2
+    views, size = [], None
+    for folder in args.captures:
+        f = Path(folder)
+        if not f.is_dir():
+            raise ValueError(f"{f} is not a folder of captures")
+        n_files = sum(1 for x in f.iterdir() if x.suffix.lower() in IMAGE_SUFFIXES)
+        if n_files != need:
+            raise ValueError(
+                f"{f.name} holds {n_files} images, expected {need}: OpenCV GrayCodePattern "
+                f"order for a {wp}x{hp} projector ({ncb} column + {nrb} row bits as "
+                f"pattern/inverse pairs, then white, then black)")
+        ims, _ = _read_images([str(f)])
+        stack = np.stack(ims).astype(np.float64)
+        if size is None:
+            size = stack.shape[1:]
+        elif stack.shape[1:] != size:
+            raise ValueError(f"{f.name} images are {stack.shape[2]}x{stack.shape[1]} px, the "
+                             f"first folder's are {size[1]}x{size[0]} px")
+        dec = decode_gray_code_pairs(stack[:-2], n_col_bits=ncb, n_row_bits=nrb,
+                                     projector_size=(wp, hp), white=stack[-2], black=stack[-1],
+                                     white_threshold=args.white_threshold,
+                                     black_threshold=args.black_threshold)
+        views.append(make_procam_view(f.name, ims[-2], dec.u, dec.v, board,
+                                      half_window=args.window, **_detect_kwargs(args)))
+    return views, (size[1], size[0]), (wp, hp)
+
+
+def cmd_procam(args: argparse.Namespace) -> int:
+    """Calibrate camera, projector and their extrinsics from Gray-code captures."""
+    from fringescan.processing.calibration import calibrate_procam, check_calibration
+    from fringescan.processing.session import save_calibration
+
+    board = _board(args)
+    views, cam_size, prj_size = _procam_views(args, board)
+    cal = calibrate_procam(views, board, cam_size, prj_size)
+    print("camera:    " + cal.camera.summary().replace("\n", "\n           "))
+    print("projector: " + cal.projector.summary().replace("\n", "\n           "))
+    print(f"stereo: RMS {cal.stereo.rms:.3f} px, baseline {cal.stereo.baseline_mm:.2f} mm")
+    skipped = sum(int((~v.mapped).sum()) for v in views)
+    if skipped:
+        print(f"{skipped} corners had too few decoded pixels around them and were left out")
+    cam, prj = cal.models()
+    print(check_calibration(cam, prj, views, board).report())
+    if args.output:
+        save_calibration(args.output, cal.to_calibration(
+            f"fringescan calibrate procam: {len(views)} poses, board {args.board} "
+            f"x {args.square_mm:g} mm"))
+        print(f"wrote {args.output}")
+    return 0
+
+
+def cmd_check(args: argparse.Namespace) -> int:
+    """Check a calibration file against Gray-code captures of a board."""
+    import cv2
+
+    from fringescan.processing.calibration import check_calibration, read_opencv_procam_xml
+    from fringescan.processing.session import load_calibration
+
+    board = _board(args)
+    path = Path(args.calibration)
+    if not path.is_file():
+        raise ValueError(f"calibration file is missing: {path}")
+    try:
+        fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
+    except (cv2.error, SystemError):
+        raise ValueError(f"{path} is not an OpenCV FileStorage file") from None
+    procam_xml = fs.isOpened() and not fs.getNode("proj_int").empty()
+    fs.release()
+    views, cam_size, prj_size = _procam_views(args, board)
+    if procam_xml:
+        cam, prj, _ = read_opencv_procam_xml(path, prj_size)
+        if cam.size != cam_size:
+            raise ValueError(f"{path.name} is for a {cam.size[0]}x{cam.size[1]} camera, but "
+                             f"the captures are {cam_size[0]}x{cam_size[1]}")
+    else:
+        c = load_calibration(path, camera_size=cam_size)
+        cam, prj = c.camera, c.projector
+    chk = check_calibration(cam, prj, views, board, tolerance=args.tolerance)
+    print(chk.report())
+    return 0 if chk.ok else 1
+
+
+# --------------------------------------------------------------------------- virtual
+def cmd_gamma(args: argparse.Namespace) -> int:
+    """Measure and correct the projector gamma on the virtual rig."""
+    import numpy as np
+
+    from fringescan.devices.virtual import RigConfig, VirtualRig
+    from fringescan.processing.gamma import (
+        correct_intensities,
+        fit_response,
+        phase_ripple,
+        predistort_patterns,
+        ramp_levels,
+    )
+    from fringescan.processing.patterns import fringe_patterns
+    from fringescan.processing.phase import phase_from_equal_steps
+
+    if args.steps < 3:
+        raise ValueError(f"--steps must be at least 3, got {args.steps}")
+    if not args.gamma > 0:
+        raise ValueError(f"--gamma must be > 0, got {args.gamma}")
+    cfg = RigConfig(camera_size=(320, 256), camera_f_px=2835.0 / 4, projector_gamma=args.gamma)
+    rig = VirtualRig("plane", cfg, rng=args.seed)
+    gt = rig.ground_truth()
+    levels = ramp_levels(args.levels, cfg.projector_bits)
+    blank = np.ones(cfg.projector_size[::-1])
+    ramp = np.stack([rig.render(lv * blank) for lv in levels]).astype(np.float64)
+    resp = fit_response(levels, ramp, mask=gt.mask)
+    pats = fringe_patterns(args.period, args.steps, size=cfg.projector_size)
+    true = 2 * np.pi * gt.projector_uv[..., 0] / args.period
+
+    def ripple(images):
+        return phase_ripple(phase_from_equal_steps(images).wrapped_phase, true, args.steps,
+                            mask=gt.mask)
+
+    raw = rig.render_sequence(pats).astype(np.float64)
+    rows = [("uncorrected", ripple(raw)),
+            ("pre-distorted patterns", ripple(rig.render_sequence(
+                predistort_patterns(pats, resp)).astype(np.float64))),
+            ("corrected intensities", ripple(np.nan_to_num(
+                correct_intensities(raw, ramp[0], ramp[-1], resp))))]
+    print(f"virtual projector gamma {args.gamma:g}: fitted gamma {resp.gamma:.4f} "
+          f"(power-law RMS {resp.power_law_rms:.4f})")
+    print(f"{'':<24}{'RMS phase error':>17}{f'{args.steps}x ripple':>14}  (rad)")
+    for name, r in rows:
+        print(f"{name:<24}{r['rms']:>17.5f}{r['harmonic']:>14.5f}")
+    return 0
+
+
+def _virtual_calibration(args: argparse.Namespace):
+    import cv2
+    import numpy as np
+
+    from fringescan.devices.boards import board_poses, board_rig, capture_board_pose
+    from fringescan.devices.virtual import RigConfig
+    from fringescan.processing.calibration import Board, calibrate_procam, make_procam_view
+
+    if not 3 <= args.poses <= 100:
+        raise ValueError(f"--poses must lie in 3..100, got {args.poses}")
+    board = Board((9, 7), 30.0)
+    b = args.binning
+    if b not in (1, 2, 4):
+        raise ValueError(f"--binning must be 1, 2 or 4, got {b}")
+    cfg = RigConfig(camera_size=(1280 // b, 1024 // b), camera_f_px=2835.0 / b)
+    g = np.random.default_rng(args.seed)
+    views = []
+    for i, (R, t) in enumerate(board_poses(board, args.poses, rng=args.seed)):
+        rig = board_rig(board, R, t, cfg, rng=g)
+        cap = capture_board_pose(rig, n_steps=4)
+        views.append(make_procam_view(f"pose {i}", cap["white"], cap["u"], cap["v"], board,
+                                      subpix_eps=1e-3, subpix_iterations=100))
+        print(f"pose {i}: board found, {int(views[-1].mapped.sum())} corners mapped")
+    flags = cv2.CALIB_FIX_K3 | cv2.CALIB_ZERO_TANGENT_DIST
+    cal = calibrate_procam(views, board, cfg.camera_size, cfg.projector_size,
+                           camera_flags=flags, projector_flags=flags)
+    return cfg, rig, cal
+
+
+def cmd_virtual(args: argparse.Namespace) -> int:
+    """Calibrate the virtual rig from rendered boards and compare with its true models."""
+    import cv2
+    import numpy as np
+
+    from fringescan.processing.session import save_calibration
+
+    cfg, rig, cal = _virtual_calibration(args)
+    cam, prj = rig.camera_model(), rig.projector_model()
+    dR = cal.stereo.R @ prj.R.T
+    print(f"RMS camera {cal.rms['camera']:.4f}, projector {cal.rms['projector']:.4f}, stereo "
+          f"{cal.rms['stereo']:.4f} px")
+    print(f"camera f {cal.camera.K[0, 0]:.2f} px (true {cam.K[0, 0]:.2f}), projector f "
+          f"{cal.projector.K[0, 0]:.2f} px (true {prj.K[0, 0]:.2f})")
+    print(f"baseline {cal.stereo.baseline_mm:.3f} mm (true {np.linalg.norm(prj.t):.3f}), "
+          f"rotation error {np.rad2deg(np.linalg.norm(cv2.Rodrigues(dR)[0])):.4f} deg")
+    if args.output:
+        save_calibration(args.output, cal.to_calibration(
+            f"virtual rig, {args.poses} rendered boards"))
+        print(f"wrote {args.output}")
+    return 0
+
+
+def cmd_acceptance(args: argparse.Namespace) -> int:
+    """Calibrate the virtual rig from rendered boards, then run the VDI/VDE 2634-2 test."""
+    from fringescan.devices.boards import acceptance_test
+    from fringescan.processing.uncertainty import acceptance_table
+
+    limits = {"PF": args.limit_pf, "PS": args.limit_ps, "SD": args.limit_sd, "F": args.limit_f}
+    for k, v in limits.items():
+        if not v > 0:
+            raise ValueError(f"--limit-{k.lower()} must be > 0 mm, got {v}")
+    cfg, _, cal = _virtual_calibration(args)
+    print(f"calibrated from {args.poses} rendered boards: RMS camera {cal.rms['camera']:.3f}, "
+          f"projector {cal.rms['projector']:.3f}, stereo {cal.rms['stereo']:.3f} px")
+    cam, prj = cal.models()
+    rows = acceptance_test(cam, prj, cfg, limits=limits, rng=args.seed)
+    print(acceptance_table(rows))
+    return 0 if all(r.passed for r in rows) else 1
+
+
+# --------------------------------------------------------------------------- parser
+def _board_args(p: argparse.ArgumentParser, board: str | None = None,
+                square: float | None = None) -> None:
+    p.add_argument("--board", required=board is None, default=board,
+                   help="inner corners (chessboard) or circles as COLSxROWS, e.g. 9x6 (count "
+                        "inner corners, not squares)" + (f"; default {board}" if board else ""))
+    p.add_argument("--square-mm", type=float, required=square is None, default=square,
+                   help="square edge (or circle spacing) in millimetres"
+                        + (f"; default {square:g}" if square else ""))
+    p.add_argument("--kind", default="chessboard",
+                   choices=("chessboard", "circles", "acircles", "charuco"),
+                   help="target type (default: chessboard; charuco: COLSxROWS inner corners, "
+                        "markers 0.75 of the square, DICT_4X4_50; camera only)")
+    p.add_argument("--no-subpix", action="store_true",
+                   help="use the detector's corners without cornerSubPix refinement")
+    p.add_argument("--subpix-eps", type=float, default=0.1,
+                   help="cornerSubPix stopping step in pixels (default 0.1, OpenCV's sample)")
+
+
+def _procam_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("captures", nargs="+",
+                   help="one folder per board pose with the OpenCV GrayCodePattern sequence "
+                        "(column then row bits, pattern/inverse pairs, MSB first), then a "
+                        "white and a black capture, in file-name order")
+    _board_args(p)
+    p.add_argument("--projector", required=True,
+                   help="projector resolution WIDTHxHEIGHT in pixels, e.g. 1024x768")
+    p.add_argument("--white-threshold", type=float, default=5.0,
+                   help="least |pattern - inverse| of a reliable bit, camera counts (default 5)")
+    p.add_argument("--black-threshold", type=float, default=40.0,
+                   help="least white - black of a lit pixel, camera counts (default 40)")
+    p.add_argument("--window", type=int, default=8,
+                   help="half size of the local-homography window in camera pixels (default 8)")
+
+
+def add_commands(subparsers: argparse._SubParsersAction) -> None:
+    """Add ``calibrate`` and its sub-commands to the main parser's sub-parsers.
+
+    Parameters
+    ----------
+    subparsers : argparse._SubParsersAction
+        The result of ``parser.add_subparsers(...)`` of the ``fringescan`` parser.
+
+    Notes
+    -----
+    Each sub-command sets ``func`` (taking the parsed namespace, returning the
+    exit status: 0 success, 1 a failed check, 2 bad input).
+    """
+    c = subparsers.add_parser(
+        "calibrate", help="calibrate cameras, the projector and its gamma; check a calibration",
+        description="Calibration from board images. Lengths in millimetres, image positions "
+                    "and errors in pixels, gray levels in camera counts.")
+    sub = c.add_subparsers(dest="calibrate_command", metavar="WHAT")
+    c.set_defaults(func=lambda a: (c.print_help(), EXIT_USAGE)[1])
+
+    p = sub.add_parser("camera", help="camera intrinsics from board images",
+                       description="Camera intrinsics (focal length and principal point in "
+                                   "pixels, OpenCV distortion k1 k2 p1 p2 k3) from images of a "
+                                   "planar board; prints per-view RMS reprojection errors "
+                                   "(pixels) and every rejected image with the reason.")
+    p.add_argument("images", nargs="+", help="board images, or folders of them")
+    _board_args(p)
+    p.add_argument("--fix-aspect-ratio", action="store_true", help="fx = fy (square pixels)")
+    p.add_argument("--per-view", action="store_true", help="print every view's RMS (pixels)")
+    p.add_argument("--output", help="write the intrinsics as OpenCV FileStorage YAML")
+    p.set_defaults(func=_guard(cmd_camera))
+
+    s = sub.add_parser("stereo", help="two cameras and their relative pose",
+                       description="Calibrate two cameras from image pairs of a board, then "
+                                   "their relative pose (rotation, translation in millimetres) "
+                                   "with the intrinsics fixed.")
+    s.add_argument("--left", nargs="+", required=True, help="images of camera 1 (or a folder)")
+    s.add_argument("--right", nargs="+", required=True, help="images of camera 2, same order")
+    _board_args(s)
+    s.add_argument("--fix-aspect-ratio", action="store_true", help="fx = fy (square pixels)")
+    s.set_defaults(func=_guard(cmd_stereo))
+
+    q = sub.add_parser("procam", help="camera + projector (inverse camera) from Gray-code "
+                                      "captures",
+                       description="Camera, projector and camera-projector extrinsics from "
+                                   "board poses under Gray code (Moreno-Taubin local "
+                                   "homographies). Prints RMS reprojection errors in pixels and "
+                                   "checks each board's triangulated depth (mm) against the "
+                                   "camera's own estimate.")
+    _procam_args(q)
+    q.add_argument("--output", help="write the calibration (OpenCV FileStorage YAML)")
+    q.set_defaults(func=_guard(cmd_procam))
+
+    k = sub.add_parser("check", help="check a calibration file against board captures",
+                       description="Triangulate the board corners of Gray-code captures with a "
+                                   "calibration file (fringescan YAML or procam-calibration "
+                                   "XML) and compare each board's depth (mm) with the "
+                                   "camera-only solvePnP depth. Exit status 1 if it fails.")
+    k.add_argument("calibration", help="calibration file")
+    _procam_args(k)
+    k.add_argument("--tolerance", type=float, default=0.005,
+                   help="largest accepted relative depth difference (default 0.005 = 0.5 %%)")
+    k.set_defaults(func=_guard(cmd_check))
+
+    g = sub.add_parser("gamma", help="fit and remove a projector gamma (virtual rig)",
+                       description="Project a gray ramp on a plane with the virtual rig, fit the "
+                                   "camera-seen response, and report the phase ripple (radians) "
+                                   "before and after pre-distortion or intensity correction.")
+    g.add_argument("--gamma", type=float, default=2.2,
+                   help="the virtual projector's gamma (default 2.2)")
+    g.add_argument("--steps", type=int, default=3, help="phase steps (default 3)")
+    g.add_argument("--period", type=float, default=32.0,
+                   help="fringe period in projector pixels (default 32)")
+    g.add_argument("--levels", type=int, default=18, help="gray levels of the ramp (default 18)")
+    g.add_argument("--seed", type=int, default=0, help="noise seed")
+    g.set_defaults(func=_guard(cmd_gamma))
+
+    v = sub.add_parser("virtual", help="calibrate the virtual rig from rendered boards",
+                       description="Render a 9x7 chessboard (30 mm squares) at several poses "
+                                   "with the virtual rig, decode phase maps, calibrate, and "
+                                   "compare focal lengths (pixels), baseline (mm) and rotation "
+                                   "(degrees) with the rig's true models.")
+    v.add_argument("--poses", type=int, default=12, help="board poses (default 12)")
+    v.add_argument("--binning", type=int, default=2,
+                   help="camera binning 1, 2 or 4 (default 2: 640x512 px, same field of view)")
+    v.add_argument("--seed", type=int, default=0, help="pose and noise seed")
+    v.add_argument("--output", help="write the calibration (OpenCV FileStorage YAML)")
+    v.set_defaults(func=_guard(cmd_virtual))
+
+    from fringescan.devices.boards import ACCEPTANCE_LIMITS_MM as lim
+
+    a = sub.add_parser("acceptance", help="VDI/VDE 2634-2 style acceptance test (virtual rig)",
+                       description="Calibrate the virtual rig from rendered boards (not from its "
+                                   "true parameters), then measure a 100 mm sphere (probing "
+                                   "errors of form PF and size PS), a 200 mm ball bar in 3 "
+                                   "orientations (sphere spacing SD) and a 400 mm plane "
+                                   "(flatness F); print each in mm against its limit. Exit "
+                                   "status 1 if any fails.")
+    a.add_argument("--poses", type=int, default=12, help="board poses (default 12)")
+    a.add_argument("--binning", type=int, default=2,
+                   help="camera binning 1, 2 or 4 (default 2: 640x512 px)")
+    a.add_argument("--seed", type=int, default=0, help="pose and noise seed")
+    for key in ("PF", "PS", "SD", "F"):
+        a.add_argument(f"--limit-{key.lower()}", type=float, default=lim[key],
+                       help=f"limit of {key} in mm (default {lim[key]:g})")
+    a.set_defaults(func=_guard(cmd_acceptance))

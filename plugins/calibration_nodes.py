@@ -1,0 +1,169 @@
+"""Calibration and metrology nodes: a calibration file as a source, gamma correction,
+and the per-point uncertainty of a cloud.
+
+Registered through the ``fringescan.nodes`` entry point ``calibration =
+fringescan.plugins.calibration_nodes:NODES``. Each ``run`` calls one function of
+:mod:`fringescan.processing` (imported inside ``run``).
+"""
+
+from __future__ import annotations
+
+from fringescan.plugins.graph import Node, Param, Port
+from fringescan.processing.progress import Progress, check_cancelled
+
+__all__ = ["NODES", "CalibrationFileNode", "GammaCorrectNode", "PointUncertaintyNode"]
+
+
+class CalibrationFileNode(Node):
+    """A rig calibration read from an OpenCV FileStorage file (``save_calibration`` format)."""
+
+    type_name = "source.calibration_file"
+    version = 1
+    category = "source"
+    description = ("Read a camera-projector calibration (OpenCV FileStorage YAML written by "
+                   "`fringescan calibrate`), optionally checking the camera image size.")
+    outputs = (Port("calibration", "calibration", "camera and projector models"),)
+    params = (
+        Param("path", "str", "", description="calibration file (.yml)"),
+        Param("camera_width", "int", None, range=(1, 100000), unit="px", optional=True,
+              description="expected camera width (checked if given)"),
+        Param("camera_height", "int", None, range=(1, 100000), unit="px", optional=True,
+              description="expected camera height (checked if given)"),
+    )
+    cacheable = False  # reads a file
+
+    def run(self, inputs: dict, params: dict, progress: Progress) -> dict:
+        from fringescan.processing.session import load_calibration
+
+        if not params["path"]:
+            raise ValueError("the calibration path is empty; set the 'path' parameter of "
+                             "source.calibration_file")
+        size = None
+        if params["camera_width"] is not None and params["camera_height"] is not None:
+            size = (params["camera_width"], params["camera_height"])
+        cal = load_calibration(params["path"], camera_size=size)
+        return {"calibration": {"camera": cal.camera, "projector": cal.projector,
+                                "rms": dict(cal.rms), "content_hash":
+                                    _file_hash(params["path"])}}
+
+
+def _file_hash(path: str) -> str:
+    import hashlib
+    from pathlib import Path
+
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+class GammaCorrectNode(Node):
+    """Linearise a view's fringe frames for a projector with a power-law response."""
+
+    type_name = "calibration.gamma_correct"
+    version = 1
+    category = "calibration"
+    description = ("Undo the projector gamma: every fringe frame becomes the commanded level "
+                   "behind it, (I - black) / (white - black) raised to 1/gamma, in camera "
+                   "counts of the white frame's scale.")
+    inputs = (Port("frames", "frames", "a view's frames with white and black captures"),)
+    outputs = (Port("frames", "frames", "the same frames, linearised"),)
+    params = (
+        Param("gamma", "float", 2.2, range=(0.2, 5.0),
+              description="projector response exponent (fit it with `fringescan calibrate "
+                          "gamma`)"),
+    )
+
+    def run(self, inputs: dict, params: dict, progress: Progress) -> dict:
+        import numpy as np
+
+        from fringescan.processing.gamma import ProjectorResponse, correct_intensities
+
+        frames = inputs["frames"]
+        white, black = frames.get("white"), frames.get("black")
+        if white is None or black is None:
+            raise ValueError("gamma correction needs the view's white and black captures; "
+                             "use a protocol that records them")
+        g = params["gamma"]
+        x = np.linspace(0.0, 1.0, 257)
+        resp = ProjectorResponse(x, x ** g, g, 0.0)
+        white = np.asarray(white, np.float64)
+        black = np.asarray(black, np.float64)
+        scale = float(np.nanmax(white - black)) if white.size else 1.0
+        stacks = {}
+        for i, (key, stack) in enumerate(frames["stacks"].items()):
+            check_cancelled(progress)
+            progress.update(i / max(1, len(frames["stacks"])), f"stack {key}")
+            lin = correct_intensities(stack, black, white, resp)
+            stacks[key] = np.nan_to_num(lin * scale)  # phase functions need finite frames
+        out = dict(frames)
+        out["stacks"] = stacks
+        out["bit_depth"] = None  # no longer raw sensor codes
+        if frames.get("content_hash"):
+            out["content_hash"] = f"{frames['content_hash']}+gamma{g:.6g}"
+        return {"frames": out}
+
+
+class PointUncertaintyNode(Node):
+    """Per-point standard deviation (mm) from the phase noise, attached to the cloud."""
+
+    type_name = "geometry.point_uncertainty"
+    version = 1
+    category = "geometry"
+    description = ("First-order propagation of the phase noise sqrt(2/N) sigma/b through the "
+                   "triangulation; adds 'uncertainty' (mm) to the cloud, which is written "
+                   "to the PLY.")
+    inputs = (
+        Port("points", "points", "organised cloud"),
+        Port("projector_coord", "projector_coord", "projector coordinate, px"),
+        Port("modulation", "modulation", "modulation of the finest period, counts"),
+        Port("calibration", "calibration", "camera and projector models"),
+        Port("frames", "frames", "the view's frames (to estimate the noise)", optional=True),
+    )
+    outputs = (Port("points", "points", "the cloud with per-point 'uncertainty' (mm)"),)
+    params = (
+        Param("n_steps", "int", 4, range=(3, 256), description="phase steps of the finest period"),
+        Param("period_px", "float", 16.0, range=(1.0, 100000.0), unit="px",
+              description="finest fringe period"),
+        Param("noise_counts", "float", None, range=(0.0, 1e6), unit="counts", optional=True,
+              description="intensity noise per frame; default: estimated from the residuals "
+                          "of the finest stack (needs the frames input, N >= 4)"),
+        Param("calibration_sigma_px", "float", 0.0, range=(0.0, 100.0), unit="px",
+              description="projector-coordinate uncertainty of the calibration (e.g. its "
+                          "projector RMS), added in quadrature"),
+    )
+
+    def run(self, inputs: dict, params: dict, progress: Progress) -> dict:
+        import numpy as np
+
+        from fringescan.processing.uncertainty import noise_from_residuals, point_uncertainty
+
+        cloud, pc, cal = inputs["points"], inputs["projector_coord"], inputs["calibration"]
+        b = np.asarray(inputs["modulation"], np.float64)
+        noise = params["noise_counts"]
+        if noise is None:
+            frames = inputs.get("frames")
+            if frames is None:
+                raise ValueError("set noise_counts or connect the frames input to estimate "
+                                 "the intensity noise")
+            keys = [k for k in frames["stacks"] if k[0] == pc["axis"]]
+            if not keys:
+                raise ValueError(f"the frames hold no stacks along axis {pc['axis']!r}")
+            key = min(keys, key=lambda k: k[1])
+            stack = np.asarray(frames["stacks"][key], np.float64)
+            from fringescan.processing.phase import phase_from_equal_steps
+
+            r = phase_from_equal_steps(stack)
+            s = noise_from_residuals(stack, r.wrapped_phase, r.modulation, r.background)
+            from scipy.ndimage import median_filter
+
+            noise = median_filter(s, size=7)  # each pixel has only N - 3 degrees of freedom
+        check_cancelled(progress)
+        valid = np.asarray(cloud.get("valid", np.ones(b.shape, bool)), bool)
+        coord = np.where(valid, pc["coord"], np.nan)
+        pu = point_uncertainty(cal["camera"], cal["projector"], coord, b, noise,
+                               params["n_steps"], params["period_px"], axis=pc["axis"],
+                               calibration_sigma_px=params["calibration_sigma_px"])
+        out = dict(cloud)
+        out["uncertainty"] = pu.sigma_mm
+        return {"points": out}
+
+
+NODES = [CalibrationFileNode, GammaCorrectNode, PointUncertaintyNode]
