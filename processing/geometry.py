@@ -107,15 +107,31 @@ def _intersect(o_p: np.ndarray, d_p: np.ndarray, n: np.ndarray) -> tuple[np.ndar
 
 def _undistort_from(model: PinholeModel, target: np.ndarray, x0: np.ndarray,
                     max_iter: int = 30, tol: float = 1e-15) -> np.ndarray:
-    """Undistort ``target`` (N, 2) by fixed-point steps from the warm start ``x0``.
+    """Undistort ``target`` (N, 2) by Newton steps from the warm start ``x0``.
 
-    ``x <- x - (distort(x) - target)`` contracts by ``|J - I| ~ 3 |k1| r^2``; from
-    a nearby start a few steps reach ``tol`` (much cheaper than a cold start).
+    Newton on ``distort(x) = target`` with the analytic 2x2 Jacobian of OpenCV's
+    model converges quadratically, also where the plain fixed point
+    ``x <- x - (distort(x) - target)`` diverges (``|J - I| > 1``, e.g. a projector
+    with k3 ~ 3 at the image corners); steps are capped at 0.05 in normalised
+    units so a poor start cannot jump past the lens's valid region.
     """
+    k1, k2, p1, p2, k3 = model.dist
     x = x0.copy()
     for _ in range(max_iter):
         step = model.distort_normalized(x) - target
-        x -= step
+        xx, yy = x[:, 0], x[:, 1]
+        r2 = xx * xx + yy * yy
+        radial = 1 + k1 * r2 + k2 * r2 * r2 + k3 * r2 * r2 * r2
+        g = 2 * k1 + 4 * k2 * r2 + 6 * k3 * r2 * r2  # d(radial)/dx = g x, d/dy = g y
+        a = radial + g * xx * xx + 2 * p1 * yy + 6 * p2 * xx  # d xd / dx
+        b = g * xx * yy + 2 * p1 * xx + 2 * p2 * yy  # d xd / dy = d yd / dx
+        d = radial + g * yy * yy + 6 * p1 * yy + 2 * p2 * xx  # d yd / dy
+        det = a * d - b * b
+        with np.errstate(divide="ignore", invalid="ignore"):
+            dx = (d * step[:, 0] - b * step[:, 1]) / det
+            dy = (a * step[:, 1] - b * step[:, 0]) / det
+        delta = np.clip(np.stack([dx, dy], axis=1), -0.05, 0.05)
+        x -= delta
         with np.errstate(invalid="ignore"):
             if not np.nanmax(np.abs(step), initial=0.0) > tol:
                 break

@@ -328,3 +328,22 @@ def test_discontinuity_mask_drops_steps_and_grazing_points():
     assert not discontinuity_mask(nan_pts)[10, 10]
     with pytest.raises(ValueError, match="max_angle_deg"):
         discontinuity_mask(pts, max_angle_deg=120.0)
+
+
+@pytest.mark.parametrize("dist", [[-0.0425, -0.660, -6.9e-4, 1.06e-3, 3.457],  # SLMaster's D4
+                                  [0.2, -1.5, 2e-3, 1e-3, 6.0]])
+def test_triangulation_converges_with_strong_projector_distortion(dist):
+    # A plain fixed-point undistortion diverges when |J - I| > 1 (large k3 at the corners);
+    # the Newton steps must still return the exact points (noiseless: float64 rounding).
+    from fringescan.processing.geometry import triangulate_points
+
+    R, t = look_at([600, 0, 0], [0, 0, 1100])
+    cam = PinholeModel.from_fov((1280, 1024), 2835.0)
+    prj = PinholeModel(K=[[2400, 0, 959.5], [0, 2400, 539.5], [0, 0, 1]], size=(1920, 1080),
+                       dist=dist, R=R, t=t)
+    X = np.random.default_rng(0).uniform([-200, -150, 950], [200, 150, 1250], (2000, 3))
+    u_p = prj.project(X)[:, 0]
+    keep = (u_p > 0) & (u_p < 1920)
+    Y = triangulate_points(cam, prj, cam.project(X)[keep], u_p[keep], iterations=6)
+    assert np.all(np.isfinite(Y))
+    assert np.abs(Y - X[keep]).max() < 1e-6
