@@ -363,9 +363,10 @@ def build_parser() -> argparse.ArgumentParser:
     pr = sub.add_parser("protocols", help="list the built-in pattern protocols")
     pr.set_defaults(func=cmd_protocols)
 
-    from fringescan.app import cli_calibrate
+    from fringescan.app import cli_calibrate, cli_gui
 
     cli_calibrate.add_commands(sub)
+    cli_gui.add_commands(sub)
     return ap
 
 

@@ -1,0 +1,906 @@
+"""The session panel: device, object, exposure, bit depth, protocol, the ring of turntable views.
+
+Capture and processing use the core exactly as the command line does
+(``fringescan scan`` / ``fringescan process``): :func:`capture_views` drives a
+:class:`~fringescan.devices.virtual.VirtualRig` into a
+:class:`~fringescan.processing.session.Session` (``write_frame`` then
+``mark_view_complete``, per-frame noise seeds so a rescan or a resume gives the
+same frames as an uninterrupted capture), and :func:`process_views` runs a
+processing graph (the built-in one by default) per view with the session as
+its source. Both are plain functions taking a progress object; the panel runs
+them in a worker process (:class:`ProcessWorker`, relayed to Qt signals by a
+thread) so the window never blocks, not even while the rig's ray casting holds
+the GIL, and shows each view's state on a ring: missing, captured,
+processed or flagged (processing failed; the tooltip says why).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from PySide6.QtCore import QPointF, QRectF, Qt, QThread, QTimer, Signal
+from PySide6.QtGui import QColor, QFont, QPainter, QPen
+from PySide6.QtWidgets import (
+    QComboBox,
+    QDoubleSpinBox,
+    QFileDialog,
+    QFormLayout,
+    QHBoxLayout,
+    QLabel,
+    QLineEdit,
+    QProgressBar,
+    QPushButton,
+    QSpinBox,
+    QVBoxLayout,
+    QWidget,
+)
+
+from fringescan.processing.progress import Progress, SubProgress, check_cancelled, ensure_progress
+
+__all__ = [
+    "CaptureSettings",
+    "ProcessWorker",
+    "SessionPanel",
+    "ViewRing",
+    "capture_views",
+    "default_graph_name",
+    "frame_rate_text",
+    "process_views",
+    "view_states",
+]
+
+STATE_COLOURS = {"missing": "#707070", "captured": "#3a78c8", "processed": "#3aa050",
+                 "flagged": "#e08a20", "busy": "#e0d040"}
+
+
+@dataclass
+class CaptureSettings:
+    """What the session panel captures with.
+
+    Attributes
+    ----------
+    object : str
+        Built-in mesh of the virtual rig or a mesh file (mm).
+    protocol : str
+        A preset of :data:`fringescan.processing.patterns.PROTOCOLS`.
+    bit_depth : int or None
+        Projector bit depth 1..14 (Table 4.1); None keeps the protocol's.
+    exposure_ms : float
+        Camera exposure; the virtual signal scales with it (10 ms: 82 % of full well on white).
+    views : int
+        Number of turntable views.
+    step_deg : float
+        Turntable rotation between views, degrees (the thesis: 30).
+    seed : int
+        Noise seed.
+
+    Examples
+    --------
+    >>> s = CaptureSettings(views=2)
+    >>> CaptureSettings.from_dict(s.to_dict()) == s
+    True
+    >>> s.protocol_object().name
+    'demo'
+    """
+
+    object: str = "bunny"
+    protocol: str = "demo"
+    bit_depth: int | None = None
+    exposure_ms: float = 10.0
+    views: int = 12
+    step_deg: float = 30.0
+    seed: int = 0
+
+    def to_dict(self) -> dict:
+        """Plain-JSON form."""
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: Mapping) -> CaptureSettings:
+        """Inverse of :meth:`to_dict` (unknown keys are ignored, for newer projects)."""
+        names = {f.name for f in dataclasses.fields(cls)}
+        return cls(**{k: v for k, v in dict(d).items() if k in names})
+
+    def protocol_object(self):
+        """The :class:`~fringescan.processing.patterns.Protocol` with this bit depth."""
+        from fringescan.processing.patterns import get_protocol
+
+        p = get_protocol(self.protocol)
+        if self.bit_depth is not None and int(self.bit_depth) != p.bit_depth:
+            p = dataclasses.replace(p, bit_depth=int(self.bit_depth))
+        return p
+
+
+def frame_rate_text(bit_depth: int) -> str:
+    """The Table 4.1 frame rate and exposure of a projector bit depth, for a label.
+
+    Examples
+    --------
+    >>> frame_rate_text(9)
+    '512 gray levels: 24 fps, 4.22 ms per frame (Table 4.1)'
+    """
+    from fringescan.processing.patterns import projector_timing
+
+    t = projector_timing(int(bit_depth))
+    return (f"{t.gray_levels} gray levels: {t.frame_rate_fps:g} fps, "
+            f"{t.exposure_ms:g} ms per frame (Table 4.1)")
+
+
+def default_graph_name(manifest: Mapping) -> str:
+    """The built-in graph for a session, as ``fringescan process`` chooses it.
+
+    Examples
+    --------
+    >>> default_graph_name({"protocol": {"method": "fft"}})
+    'fft-single'
+    """
+    method = manifest.get("protocol", {}).get("method", "phase-shift")
+    return "fft-single" if method == "fft" else "thesis-sculpture"
+
+
+def view_states(session_path: str | os.PathLike) -> dict[int, str]:
+    """``{view index: "missing" | "captured" | "processed"}`` of a session folder.
+
+    A view counts as missing while any of its frames is absent, whatever its
+    manifest says (an interrupted capture).
+    """
+    from fringescan.processing.session import Session
+
+    s = Session.open(session_path)
+    out = {}
+    for v in s.views:
+        status = v.get("status", "missing")
+        if status != "missing" and s.missing_frames(v["index"]):
+            status = "missing"
+        out[int(v["index"])] = status if status in ("captured", "processed") else "missing"
+    return out
+
+
+def capture_views(session_path: str | os.PathLike, settings: CaptureSettings,
+                  progress: Progress | None = None, views: list[int] | None = None,
+                  rescan: bool = False,
+                  on_view: Callable[[int, str], None] | None = None) -> list[int]:
+    """Capture turntable views on the virtual rig into a session folder (as ``fringescan scan``).
+
+    Parameters
+    ----------
+    session_path : path
+        Session folder; created with ``settings`` when it holds no session, else
+        opened (its own device settings are then used, as ``scan --resume``).
+    settings : CaptureSettings
+    progress : Progress, optional
+        ``update(fraction, "view i frame k/n")``; cancellation is checked before each frame.
+    views : list of int, optional
+        Views to capture (default: every view with missing frames).
+    rescan : bool
+        Capture the given views again even if complete (their results are removed).
+    on_view : callable, optional
+        ``on_view(index, "captured")`` after each view (called on the capturing thread).
+
+    Returns
+    -------
+    list of int
+        The views captured.
+
+    Raises
+    ------
+    Cancelled
+        When the progress object asks to stop; finished frames stay on disk.
+    ValueError
+        Unknown object or protocol, or a session not captured on the virtual rig.
+    """
+    from fringescan.devices.virtual import RigConfig, VirtualRig, available_meshes
+    from fringescan.processing.session import MANIFEST, Calibration, Session
+
+    progress = ensure_progress(progress)
+    root = Path(session_path)
+    if (root / MANIFEST).is_file():
+        session = Session.open(root)
+        dev = session.manifest.get("device", {})
+        if dev.get("kind") != "virtual-rig":
+            raise ValueError(f"{root} was not captured on the virtual rig; it cannot be "
+                             "(re)captured here")
+        obj, seed = dev["object"], int(dev["seed"])
+        config = RigConfig.from_dict(dev["config"])
+        exposure = float(dev.get("exposure_ms", config.exposure_ms))
+        protocol = session.protocol
+    else:
+        if settings.object not in available_meshes() and not Path(settings.object).is_file():
+            raise ValueError(f"unknown object {settings.object!r}: use one of "
+                             f"{available_meshes()} or a mesh file (mm)")
+        if settings.views < 1:
+            raise ValueError(f"the number of views must be at least 1, got {settings.views}")
+        obj, seed = settings.object, int(settings.seed)
+        protocol = settings.protocol_object()
+        config = RigConfig(projector_bits=protocol.bit_depth)
+        exposure = float(settings.exposure_ms)
+        session = None
+    progress.update(0.0, "preparing the virtual rig")
+    rig = VirtualRig(mesh=obj, config=config, rng=seed)
+    if session is None:
+        calib = Calibration(rig.camera_model(), rig.projector_model(),
+                            turntable_axis_point=np.asarray(config.turntable_axis_point_mm),
+                            turntable_axis_direction=np.asarray(config.turntable_axis_direction),
+                            source="virtual rig: true parameters")
+        session = Session.create(
+            root, protocol=protocol, calibration=calib,
+            angles_deg=[i * float(settings.step_deg) for i in range(int(settings.views))],
+            camera_bit_depth=config.camera_bits,
+            device={"kind": "virtual-rig", "object": obj, "seed": seed,
+                    "config": config.to_dict(), "exposure_ms": exposure})
+    specs = protocol.frames()
+    if views is None:
+        views = [v for v in session.view_indices
+                 if rescan or not all(session.frame_done(v, i) for i in range(len(specs)))]
+    unknown = [v for v in views if v not in session.view_indices]
+    if unknown:
+        raise ValueError(f"views {unknown} are not in this session "
+                         f"(views: {session.view_indices})")
+    todo = [(v, i) for v in views for i in range(len(specs))
+            if rescan or not session.frame_done(v, i)]
+    size = rig.projector_model().size
+    done = 0
+    for v in views:
+        entry = session._view(v)
+        frames = [i for i in range(len(specs)) if rescan or not session.frame_done(v, i)]
+        if rescan:
+            for p in session.results_dir(v).glob("*"):
+                p.unlink()
+            entry.pop("results", None)
+            entry["status"] = "missing"
+        rig.set_turntable(float(entry["angle_deg"]))
+        for i in frames:
+            check_cancelled(progress)
+            # The same per-frame seed as `fringescan scan`: a rescan reproduces the frames.
+            rig.rng = np.random.default_rng([seed, v + 1, i])
+            image = rig.render(protocol.pattern(specs[i], size=size), exposure_ms=exposure)
+            session.write_frame(v, i, image, {"exposure_ms": exposure})
+            done += 1
+            progress.update(done / max(len(todo), 1), f"view {v} frame {i + 1}/{len(specs)}")
+        session.mark_view_complete(v)
+        if on_view is not None:
+            on_view(v, "captured")
+    session.save_manifest()
+    progress.update(1.0, f"captured {len(views)} views")
+    return list(views)
+
+
+def _maps_of(results: Mapping) -> dict[str, np.ndarray]:
+    """Wrapped/unwrapped phase, modulation and mask of one view's graph results."""
+    maps: dict[str, np.ndarray] = {}
+    for outs in results.values():
+        if "phase_set" in outs and "wrapped" not in maps:
+            ps = outs["phase_set"]
+            maps["wrapped"] = np.asarray(ps["wrapped"][-1])
+            if ps.get("modulation") is not None:
+                maps["modulation"] = np.asarray(ps["modulation"])
+        if "absolute_phase" in outs and "unwrapped" not in maps:
+            maps["unwrapped"] = np.asarray(outs["absolute_phase"]["phase"])
+        if "mask" in outs and isinstance(outs["mask"], np.ndarray):
+            maps["mask"] = np.asarray(outs["mask"], bool)
+        if "modulation" in outs and isinstance(outs["modulation"], np.ndarray):
+            maps.setdefault("modulation", np.asarray(outs["modulation"]))
+        if "height" in outs and isinstance(outs["height"], np.ndarray):
+            maps["height"] = np.asarray(outs["height"])
+    return maps
+
+
+def process_views(session_path: str | os.PathLike, views: list[int] | None = None,
+                  graph: Any = None, progress: Progress | None = None,
+                  on_view: Callable[[int, dict], None] | None = None) -> dict[int, dict]:
+    """Run a processing graph over views of a session (as ``fringescan process``).
+
+    Parameters
+    ----------
+    session_path : path
+    views : list of int, optional
+        Default: every captured view.
+    graph : Graph, dict or None
+        The graph (or its JSON document) with a ``source.session_view`` node;
+        default the built-in graph of the session's protocol.
+    progress : Progress, optional
+        Each view gets an equal share.
+    on_view : callable, optional
+        ``on_view(index, result)`` after each view, with ``result`` as returned.
+
+    Returns
+    -------
+    dict
+        ``{view: {"paths": [...], "n_points": int or None, "maps": {name: (H, W)}}}``.
+
+    Raises
+    ------
+    ValueError
+        Incomplete views (naming the missing frames), a graph without a session
+        source, or a graph that does not validate.
+    GraphError
+        A node failed (the node is named).
+    """
+    from fringescan.plugins.graph import Graph
+    from fringescan.processing.session import Session
+    from fringescan.resources import graph_path
+
+    progress = ensure_progress(progress)
+    session = Session.open(session_path)
+    if views is None:
+        views = [v for v in session.view_indices if not session.missing_frames(v)]
+    incomplete = {v: session.missing_frames(v) for v in views}
+    incomplete = {v: m for v, m in incomplete.items() if m}
+    if incomplete:
+        raise ValueError("the session is incomplete, nothing was processed: " + "; ".join(
+            f"view {v}: {len(m)} frames missing, first {m[0].name}"
+            for v, m in incomplete.items()) + " (capture or rescan those views)")
+    if graph is None:
+        graph = Graph.load(graph_path(default_graph_name(session.manifest)))
+    elif isinstance(graph, Mapping):
+        graph = Graph.from_dict(graph)
+    sources = [n for n in graph.node_ids if graph.node_type(n) == "source.session_view"]
+    if not sources:
+        raise ValueError("the graph has no 'source.session_view' node to read the session")
+    ref = session.manifest.get("reference_plane")
+    if ref:
+        for n in graph.node_ids:
+            if graph.node_type(n) == "geometry.height_from_phase":
+                for param, key in (("L", "L_mm"), ("D", "D_mm"), ("f0", "f0_per_mm"),
+                                   ("phase_sign", "phase_sign")):
+                    if key in ref:
+                        graph.set_param(n, param, ref[key])
+    out: dict[int, dict] = {}
+    for k, v in enumerate(views):
+        for n in sources:
+            graph.set_param(n, "path", os.fspath(session_path))
+            if not graph.params(n).get("reference"):
+                graph.set_param(n, "view", int(v))
+        problems = graph.validate()
+        if problems:
+            raise ValueError("the graph is not valid: " + "; ".join(problems))
+        sub = SubProgress(progress, k / len(views), (k + 1) / len(views), prefix=f"view {v}: ")
+        results = graph.execute(progress=sub)
+        paths = [val for outs in results.values() for key, val in outs.items()
+                 if key == "path" and val]
+        npts = [outs.get("n_points") for outs in results.values() if "n_points" in outs]
+        out[v] = {"paths": paths, "n_points": npts[0] if npts else None,
+                  "maps": _maps_of(results)}
+        if on_view is not None:
+            on_view(v, out[v])
+    progress.update(1.0, f"processed {len(views)} views")
+    return out
+
+
+# --------------------------------------------------------------------------- worker process
+class _QueueProgress:
+    """Progress of the child process: updates go to a queue, cancel is a shared event."""
+
+    def __init__(self, queue: Any, cancel: Any) -> None:
+        self.queue, self.cancel = queue, cancel
+
+    def update(self, fraction: float, message: str = "") -> None:  # noqa: D102
+        self.queue.put(("progress", float(fraction), str(message)))
+
+    def cancelled(self) -> bool:  # noqa: D102
+        return self.cancel.is_set()
+
+
+def _child_main(kind: str, kwargs: dict, queue: Any, cancel: Any) -> None:
+    """Entry point of the worker process: run :func:`capture_views` or :func:`process_views`."""
+    from fringescan.processing.progress import Cancelled
+
+    if hasattr(os, "nice"):
+        os.nice(5)  # background work: the window (and the X server) keep the CPU first
+    progress = _QueueProgress(queue, cancel)
+    try:
+        if kind == "capture":
+            result = capture_views(progress=progress,
+                                   on_view=lambda v, s: queue.put(("view", v, s, None)),
+                                   **kwargs)
+        else:
+            result = process_views(progress=progress,
+                                   on_view=lambda v, r: queue.put(("view", v, "processed", r)),
+                                   **kwargs)
+            # the maps went with each view already; the summary carries only paths and counts
+            result = {v: {k: x for k, x in r.items() if k != "maps"} for v, r in result.items()}
+        queue.put(("done", result))
+    except Cancelled:
+        queue.put(("cancelled",))
+    except Exception as exc:  # reported to the window, never lost in the child
+        msg = str(exc) if type(exc).__name__ == "GraphError" else f"{type(exc).__name__}: {exc}"
+        queue.put(("error", msg))
+
+
+def _warm_up_multiprocessing() -> None:
+    import multiprocessing as mp
+    import multiprocessing.popen_spawn_posix  # noqa: F401 (imported by the first start)
+
+    ctx = mp.get_context("spawn")
+    ctx.Event()
+    ctx.Queue().close()
+
+
+class ProcessWorker(QThread):
+    """Runs a capture or a processing in a separate process; reports by Qt signals.
+
+    The virtual rig's ray casting and parts of the processing hold Python's GIL
+    for hundreds of milliseconds; in another process they cannot freeze the
+    window. This thread only relays the child's queue to signals.
+
+    Signals
+    -------
+    progressed(float, str), view_event(int, str, object), succeeded(object),
+    failed(str, object), was_cancelled()
+    """
+
+    progressed = Signal(float, str)
+    view_event = Signal(int, str, object)
+    succeeded = Signal(object)
+    failed = Signal(str, object)
+    was_cancelled = Signal()
+
+    def __init__(self, kind: str, kwargs: dict, parent: Any = None) -> None:
+        super().__init__(parent)
+        import multiprocessing as mp
+
+        self._ctx = mp.get_context("spawn")
+        self._kind, self._kwargs = kind, kwargs
+        self._queue = self._ctx.Queue()
+        self._cancel = self._ctx.Event()
+
+    def cancel(self) -> None:
+        """Ask the child to stop at its next cancellation check."""
+        self._cancel.set()
+
+    def run(self) -> None:  # noqa: D102 (the relay thread)
+        import queue as _q
+
+        proc = self._ctx.Process(target=_child_main, daemon=True,
+                                 args=(self._kind, self._kwargs, self._queue, self._cancel))
+        proc.start()
+        outcome = None
+        while outcome is None:
+            try:
+                msg = self._queue.get(timeout=0.1)
+            except _q.Empty:
+                if proc.is_alive():
+                    continue
+                try:  # the last message may arrive just after the child ended
+                    msg = self._queue.get(timeout=1.0)
+                except _q.Empty:
+                    outcome = ("error", f"the {self._kind} process ended unexpectedly "
+                                        f"(exit code {proc.exitcode})")
+                    break
+            if msg[0] == "progress":
+                self.progressed.emit(msg[1], msg[2])
+            elif msg[0] == "view":
+                self.view_event.emit(int(msg[1]), msg[2], msg[3])
+            else:
+                outcome = msg
+        proc.join(10)
+        if outcome[0] == "done":
+            self.succeeded.emit(outcome[1])
+        elif outcome[0] == "cancelled":
+            self.was_cancelled.emit()
+        else:
+            self.failed.emit(outcome[1], None)
+
+
+# --------------------------------------------------------------------------- the ring
+class ViewRing(QWidget):
+    """The turntable views on a circle, coloured by state; click one to select it."""
+
+    view_clicked = Signal(int)
+
+    def __init__(self, parent: QWidget | None = None) -> None:
+        super().__init__(parent)
+        self.setMinimumSize(220, 220)
+        self.angles: dict[int, float] = {}
+        self.states: dict[int, str] = {}
+        self.reasons: dict[int, str] = {}
+        self.selected: int | None = None
+        self.setMouseTracking(True)
+
+    def set_views(self, angles: Mapping[int, float], states: Mapping[int, str]) -> None:
+        """Show views ``{index: angle_deg}`` with states ``{index: state}``."""
+        self.angles = dict(angles)
+        self.states = {v: states.get(v, "missing") for v in self.angles}
+        self.reasons = {v: r for v, r in self.reasons.items() if v in self.angles}
+        if self.selected not in self.angles:
+            self.selected = next(iter(self.angles), None)
+        self.update()
+
+    def set_state(self, view: int, state: str, reason: str = "") -> None:
+        """Change one view's state (``reason`` shown as its tooltip when flagged)."""
+        self.states[view] = state
+        if reason:
+            self.reasons[view] = reason
+        else:
+            self.reasons.pop(view, None)
+        self.update()
+
+    def _centres(self) -> dict[int, QPointF]:
+        w, h = self.width(), self.height()
+        r = 0.38 * min(w, h)
+        c = QPointF(w / 2, h / 2)
+        # angle 0 at the top, counter-clockwise as the turntable turns seen from above
+        return {v: c + QPointF(-r * math.sin(math.radians(a)), -r * math.cos(math.radians(a)))
+                for v, a in self.angles.items()}
+
+    def paintEvent(self, event: Any) -> None:  # noqa: D102
+        p = QPainter(self)
+        p.setRenderHint(QPainter.Antialiasing)
+        w, h = self.width(), self.height()
+        r = 0.38 * min(w, h)
+        p.setPen(QPen(QColor("#888888"), 1, Qt.DashLine))
+        p.drawEllipse(QPointF(w / 2, h / 2), r, r)
+        p.setFont(QFont("Sans", 8))
+        n = len(self.angles)
+        rad = max(6.0, min(16.0, math.pi * r / max(n, 1) * 0.8))
+        for v, c in self._centres().items():
+            p.setPen(QPen(QColor("#ffd54a") if v == self.selected else QColor("#202020"),
+                          3 if v == self.selected else 1))
+            p.setBrush(QColor(STATE_COLOURS.get(self.states.get(v, "missing"), "#707070")))
+            p.drawEllipse(c, rad, rad)
+            p.setPen(QColor("#ffffff"))
+            p.drawText(QRectF(c.x() - rad, c.y() - rad, 2 * rad, 2 * rad),
+                       int(Qt.AlignCenter), str(v))
+        p.setPen(QColor("#404040"))
+        y = 4
+        for state in ("missing", "captured", "processed", "flagged"):
+            p.setBrush(QColor(STATE_COLOURS[state]))
+            p.drawRect(QRectF(4, y + 2, 8, 8))
+            p.drawText(QRectF(16, y, 100, 12), int(Qt.AlignLeft | Qt.AlignVCenter), state)
+            y += 13
+        p.end()
+
+    def _view_at(self, pos: QPointF) -> int | None:
+        best, dist = None, 1e9
+        for v, c in self._centres().items():
+            d = math.hypot(c.x() - pos.x(), c.y() - pos.y())
+            if d < dist:
+                best, dist = v, d
+        return best if dist < 22 else None
+
+    def mousePressEvent(self, event: Any) -> None:  # noqa: D102
+        v = self._view_at(event.position())
+        if v is not None:
+            self.selected = v
+            self.update()
+            self.view_clicked.emit(v)
+
+    def mouseMoveEvent(self, event: Any) -> None:  # noqa: D102
+        v = self._view_at(event.position())
+        if v is None:
+            self.setToolTip("")
+        else:
+            text = f"view {v} at {self.angles[v]:g} deg: {self.states.get(v, 'missing')}"
+            if v in self.reasons:
+                text += f"\n{self.reasons[v]}"
+            self.setToolTip(text)
+
+
+# --------------------------------------------------------------------------- the panel
+class SessionPanel(QWidget):
+    """Capture settings, the ring of views, capture / process / rescan with progress and cancel.
+
+    Signals
+    -------
+    session_changed(str)
+        A session folder was opened or created.
+    view_selected(int)
+    view_processed(int, object)
+        A view's result (see :func:`process_views`), as soon as that view is done.
+    capture_finished(object), process_finished(object)
+        The list of captured views / the dict of processed results.
+    work_failed(str)
+        A capture or processing failed or was cancelled (the message says which).
+    busy_changed(bool)
+    """
+
+    session_changed = Signal(str)
+    view_selected = Signal(int)
+    view_processed = Signal(int, object)
+    capture_finished = Signal(object)
+    process_finished = Signal(object)
+    work_failed = Signal(str)
+    busy_changed = Signal(bool)
+
+    def __init__(self, parent: QWidget | None = None) -> None:
+        super().__init__(parent)
+        from fringescan.devices.virtual import available_meshes
+        from fringescan.processing.patterns import PROTOCOLS
+
+        self.session_path: str | None = None
+        self.graph_provider: Callable[[], Any] | None = None
+        self._worker: ProcessWorker | None = None
+        self._kind = ""
+        self.last_result: Any = None
+        self.last_message = ""
+
+        self.device = QComboBox()
+        self.device.addItem("virtual rig (1280x1024 14-bit camera, 1920x1080 projector)")
+        self.object = QComboBox()
+        self.object.addItems(available_meshes())
+        self.object.setEditable(True)
+        self.object.setCurrentText("bunny")
+        self.object.setToolTip("built-in mesh of the virtual rig, or a mesh file in mm")
+        self.protocol = QComboBox()
+        self.protocol.addItems(list(PROTOCOLS))
+        self.protocol.setCurrentText("demo")
+        self.protocol_info = QLabel("")
+        self.protocol_info.setWordWrap(True)
+        self.bits = QSpinBox()
+        self.bits.setRange(1, 14)
+        self.bits.setToolTip("projector bit depth: each bit halves the frame rate (Table 4.1)")
+        self.rate = QLabel("")
+        self.exposure = QDoubleSpinBox()
+        self.exposure.setRange(0.01, 1000.0)
+        self.exposure.setDecimals(2)
+        self.exposure.setValue(10.0)
+        self.exposure.setSuffix(" ms")
+        self.exposure.setToolTip("camera exposure: 10 ms fills 82 % of the full well on white; "
+                                 "longer saturates (see the histogram)")
+        self.n_views = QSpinBox()
+        self.n_views.setRange(1, 360)
+        self.n_views.setValue(12)
+        self.step = QDoubleSpinBox()
+        self.step.setRange(0.0, 360.0)
+        self.step.setValue(30.0)
+        self.step.setSuffix(" deg")
+        self.step.setToolTip("turntable rotation between views (the thesis: 30 degrees)")
+        self.folder = QLineEdit()
+        self.folder.setPlaceholderText("session folder")
+        browse = QPushButton("...")
+        browse.setMaximumWidth(30)
+        browse.clicked.connect(self._browse)
+
+        self.ring = ViewRing()
+        self.ring.view_clicked.connect(self.view_selected.emit)
+        self.capture_button = QPushButton("Capture")
+        self.process_button = QPushButton("Process")
+        self.rescan_button = QPushButton("Rescan view")
+        self.cancel_button = QPushButton("Cancel")
+        self.cancel_button.setEnabled(False)
+        self.capture_button.clicked.connect(lambda: self.capture())
+        self.process_button.clicked.connect(lambda: self.process())
+        self.rescan_button.clicked.connect(lambda: self.rescan())
+        self.cancel_button.clicked.connect(self.cancel)
+        self.progress = QProgressBar()
+        self.progress.setRange(0, 1000)
+        self.status = QLabel("")
+        self.status.setWordWrap(True)
+
+        form = QFormLayout()
+        form.addRow("device", self.device)
+        form.addRow("object", self.object)
+        form.addRow("protocol", self.protocol)
+        form.addRow("", self.protocol_info)
+        form.addRow("bit depth", self.bits)
+        form.addRow("", self.rate)
+        form.addRow("exposure", self.exposure)
+        form.addRow("views", self.n_views)
+        form.addRow("step", self.step)
+        row = QHBoxLayout()
+        row.addWidget(self.folder)
+        row.addWidget(browse)
+        form.addRow("session", row)
+        buttons = QHBoxLayout()
+        for b in (self.capture_button, self.process_button, self.rescan_button,
+                  self.cancel_button):
+            buttons.addWidget(b)
+        lay = QVBoxLayout(self)
+        lay.addLayout(form)
+        lay.addWidget(self.ring, 1)
+        lay.addLayout(buttons)
+        lay.addWidget(self.progress)
+        lay.addWidget(self.status)
+
+        # Start multiprocessing's helpers (its resource tracker) once the window is
+        # idle, not in the click that starts the first capture.
+        QTimer.singleShot(500, _warm_up_multiprocessing)
+        self.protocol.currentTextChanged.connect(self._protocol_changed)
+        self.bits.valueChanged.connect(self._bits_changed)
+        self._protocol_changed(self.protocol.currentText())
+
+    # ----------------------------------------------------------------- settings
+    def _protocol_changed(self, name: str) -> None:
+        from fringescan.processing.patterns import PROTOCOLS
+
+        p = PROTOCOLS.get(name)
+        if p is None:
+            return
+        periods = ", ".join(f"{x:g}" for x in p.periods_px)
+        self.protocol_info.setText(f"{p.n_frames} frames: {p.n_steps} steps at [{periods}] px"
+                                   + (f", {p.gray_bits} Gray bits" if p.gray_bits else "")
+                                   + (" (single-frame FFT)" if p.method == "fft" else ""))
+        self.bits.setValue(p.bit_depth)
+        self._bits_changed(p.bit_depth)
+
+    def _bits_changed(self, bits: int) -> None:
+        self.rate.setText(frame_rate_text(bits))
+
+    def settings(self) -> CaptureSettings:
+        """The settings shown."""
+        return CaptureSettings(object=self.object.currentText(),
+                               protocol=self.protocol.currentText(),
+                               bit_depth=int(self.bits.value()),
+                               exposure_ms=float(self.exposure.value()),
+                               views=int(self.n_views.value()),
+                               step_deg=float(self.step.value()))
+
+    def set_settings(self, s: CaptureSettings) -> None:
+        """Show ``s`` (as saved in a project)."""
+        self.object.setCurrentText(s.object)
+        self.protocol.setCurrentText(s.protocol)
+        if s.bit_depth is not None:
+            self.bits.setValue(int(s.bit_depth))
+        self.exposure.setValue(float(s.exposure_ms))
+        self.n_views.setValue(int(s.views))
+        self.step.setValue(float(s.step_deg))
+
+    def _browse(self) -> None:
+        name = QFileDialog.getExistingDirectory(self, "Session folder")
+        if name:
+            self.folder.setText(name)
+            if (Path(name) / "session.json").is_file():
+                self.open_session(name)
+
+    # ----------------------------------------------------------------- session
+    def open_session(self, path: str | os.PathLike) -> None:
+        """Show an existing session folder (SessionError if it is not one)."""
+        from fringescan.processing.session import Session
+
+        s = Session.open(path)
+        self.session_path = os.fspath(path)
+        self.folder.setText(self.session_path)
+        self.ring.set_views({int(v["index"]): float(v["angle_deg"]) for v in s.views},
+                            view_states(path))
+        proto = s.manifest.get("protocol", {}).get("name")
+        if proto:
+            self.protocol.setCurrentText(proto)
+        self.session_changed.emit(self.session_path)
+
+    def selected_view(self) -> int | None:
+        """The view selected on the ring."""
+        return self.ring.selected
+
+    def select_view(self, view: int) -> None:
+        """Select a view on the ring."""
+        self.ring.selected = view
+        self.ring.update()
+        self.view_selected.emit(view)
+
+    # ----------------------------------------------------------------- work
+    @property
+    def is_busy(self) -> bool:
+        """True while a capture or processing runs."""
+        return self._worker is not None
+
+    def _start(self, kind: str, kwargs: dict) -> bool:
+        if self._worker is not None:
+            self._say("busy: cancel the current work first", error=True)
+            return False
+        self._kind = kind
+        w = ProcessWorker(kind, kwargs, self)
+        w.progressed.connect(self._on_progress)
+        w.view_event.connect(self._on_view_event)
+        w.succeeded.connect(self._on_done)
+        w.failed.connect(lambda msg, exc: self._on_failed(msg))
+        w.was_cancelled.connect(lambda: self._on_failed(f"{kind} cancelled"))
+        w.finished.connect(self._on_thread_finished)
+        self._worker = w
+        for b in (self.capture_button, self.process_button, self.rescan_button):
+            b.setEnabled(False)
+        self.cancel_button.setEnabled(True)
+        self.progress.setValue(0)
+        self.busy_changed.emit(True)
+        w.start()
+        return True
+
+    def _folder(self) -> str | None:
+        path = self.folder.text().strip() or self.session_path
+        if not path:
+            self._say("choose a session folder first", error=True)
+            return None
+        return path
+
+    def capture(self, views: list[int] | None = None, rescan: bool = False) -> bool:
+        """Capture (or resume) the session in the folder on a worker thread."""
+        path = self._folder()
+        if path is None:
+            return False
+        settings = self.settings()
+        if not (Path(path) / "session.json").is_file():
+            angles = {i: i * settings.step_deg for i in range(settings.views)}
+            self.ring.set_views(angles, {})
+        self.session_path = path
+        self._say("capturing..." if not rescan else f"rescanning view(s) {views}...")
+        return self._start("capture", {"session_path": path, "settings": settings,
+                                       "views": views, "rescan": rescan})
+
+    def rescan(self, view: int | None = None) -> bool:
+        """Capture one view again (default: the selected view)."""
+        view = self.selected_view() if view is None else view
+        if view is None:
+            self._say("select a view on the ring first", error=True)
+            return False
+        self.ring.set_state(view, "missing")
+        return self.capture(views=[view], rescan=True)
+
+    def process(self, views: list[int] | None = None) -> bool:
+        """Process captured views on a worker thread with the editor's graph or the built-in one."""
+        path = self._folder()
+        if path is None:
+            return False
+        graph = None
+        if self.graph_provider is not None:
+            g = self.graph_provider()
+            if g is not None and any(g.node_type(n) == "source.session_view"
+                                     for n in g.node_ids):
+                graph = g
+        self._say("processing...")
+        return self._start("process", {"session_path": path, "views": views,
+                                       "graph": None if graph is None else graph.to_dict()})
+
+    def cancel(self) -> None:
+        """Ask the running capture or processing to stop."""
+        if self._worker is not None:
+            self._worker.cancel()
+            self._say("cancelling...")
+
+    def wait(self, ms: int = 60000) -> bool:
+        """Block until the worker ends (shutdown); True if it ended."""
+        return True if self._worker is None else self._worker.wait(ms)
+
+    def _on_view_event(self, view: int, state: str, result: Any = None) -> None:
+        self.ring.set_state(view, state)
+        if state == "processed" and result is not None:
+            self.view_processed.emit(view, result)
+
+    def _on_progress(self, fraction: float, message: str) -> None:
+        self.progress.setValue(int(round(fraction * 1000)))
+        self.status.setText(message)
+
+    def _on_done(self, result: Any) -> None:
+        self.last_result = result
+        if self._kind == "capture":
+            self._say(f"captured views {result}")
+            if self.session_path:
+                self.open_session(self.session_path)
+            self.capture_finished.emit(result)
+        else:
+            self._say(f"processed views {sorted(result)}")
+            self.process_finished.emit(result)
+
+    def _on_failed(self, message: str) -> None:
+        if self._kind == "process":
+            import re
+
+            m = re.search(r"view (\d+):", self.status.text())
+            if m and "cancelled" not in message:
+                self.ring.set_state(int(m.group(1)), "flagged", message)
+        self._say(message, error=True)
+        if self.session_path and (Path(self.session_path) / "session.json").is_file():
+            states = view_states(self.session_path)
+            for v, s in states.items():
+                if self.ring.states.get(v) != "flagged":
+                    self.ring.set_state(v, s)
+        self.work_failed.emit(message)
+
+    def _on_thread_finished(self) -> None:
+        w, self._worker = self._worker, None
+        if w is not None:
+            w.deleteLater()
+        for b in (self.capture_button, self.process_button, self.rescan_button):
+            b.setEnabled(True)
+        self.cancel_button.setEnabled(False)
+        self.busy_changed.emit(False)
+
+    def _say(self, text: str, error: bool = False) -> None:
+        self.last_message = text
+        self.status.setStyleSheet("color: #d04040" if error else "")
+        self.status.setText(text)

@@ -1,0 +1,317 @@
+"""The window driven as a user would: capture, process, view, export, save and reopen.
+
+Timings are printed (run with ``-s``), never asserted: launch-to-window time
+and the longest event-loop stall during a capture, measured with a 10 ms timer.
+"""
+
+from __future__ import annotations
+
+import os
+
+import pytest
+
+if not os.environ.get("DISPLAY") and not os.environ.get("WAYLAND_DISPLAY"):
+    pytest.skip("the GUI tests need a display (scripts/test.sh starts Xvfb)",
+                allow_module_level=True)
+pytest.importorskip("PySide6", reason="the GUI tests need PySide6 (the gui extra)")
+pytest.importorskip("pytestqt", reason="the GUI tests need pytest-qt (the test extra)")
+
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+from PySide6.QtCore import QSettings, QTimer
+
+SHOTS = Path(__file__).resolve().parents[2] / "docs" / "screenshots"
+
+
+class StallMeter:
+    """Largest gap between ticks of a 10 ms QTimer: how long the event loop was blocked."""
+
+    def __init__(self) -> None:
+        self.timer = QTimer()
+        self.timer.setInterval(10)
+        self.timer.timeout.connect(self._tick)
+        self.last = None
+        self.max_gap = 0.0
+        self.ticks = 0
+
+    def _tick(self) -> None:
+        now = time.perf_counter()
+        if self.last is not None:
+            self.max_gap = max(self.max_gap, now - self.last)
+        self.last = now
+        self.ticks += 1
+
+    def start(self) -> None:
+        self.last = time.perf_counter()
+        self.timer.start()
+
+    def stop(self) -> None:
+        self.timer.stop()
+
+
+@pytest.fixture
+def settings(tmp_path):
+    return QSettings(str(tmp_path / "settings.ini"), QSettings.IniFormat)
+
+
+def _window(qtbot, settings):
+    from fringescan.app.gui import MainWindow
+
+    w = MainWindow(settings=settings)
+    qtbot.addWidget(w)
+    w.show()
+    qtbot.waitExposed(w)
+    qtbot.waitUntil(lambda: w.viewport.plotter is not None, timeout=15000)
+    return w
+
+
+@pytest.fixture
+def window(qtbot, settings):
+    w = _window(qtbot, settings)
+    yield w
+    w.close()
+
+
+def test_launch_to_window_time():
+    t0 = time.perf_counter()
+    proc = subprocess.Popen([sys.executable, "-m", "fringescan.app.gui", "--exit-when-shown"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    line = proc.stdout.readline()
+    shown = time.perf_counter() - t0
+    out, err = proc.communicate(timeout=60)
+    assert proc.returncode == 0, err
+    assert "window shown" in line
+    # Whether VTK and open3d stayed out of the start-up path is what matters here.
+    print(f"\nlaunch-to-window: {shown:.2f} s from process start ({line.strip()})")
+
+
+def test_window_starts_without_open3d_or_vtk():
+    code = ("import sys, os\n"
+            "os.environ.setdefault('QT_API', 'pyside6')\n"
+            "from PySide6.QtWidgets import QApplication\n"
+            "app = QApplication([])\n"
+            "from fringescan.app.gui import MainWindow\n"
+            "w = MainWindow()\n"
+            "print(sorted(m for m in ('open3d', 'vtk', 'pyvista', 'vtkmodules') "
+            "if m in sys.modules))\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         timeout=60)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip().splitlines()[-1] == "[]"
+
+
+@pytest.mark.slow
+def test_capture_process_view_export_save_reopen(window, qtbot, tmp_path, settings):
+    w = window
+    panel = w.session_panel
+    session = tmp_path / "bunny"
+    panel.set_settings(panel.settings().__class__(object="bunny", protocol="demo", views=2,
+                                                  step_deg=90.0))
+    assert panel.rate.text() == "256 gray levels: 47 fps, 2.11 ms per frame (Table 4.1)"
+    panel.folder.setText(str(session))
+    meter = StallMeter()
+    meter.start()
+    with qtbot.waitSignal(panel.capture_finished, timeout=60000):
+        panel.capture_button.click()
+    meter.stop()
+    qtbot.waitUntil(lambda: not panel.is_busy, timeout=5000)
+    print(f"\nlongest event-loop stall during a 2-view capture: {1000 * meter.max_gap:.0f} ms "
+          f"({meter.ticks} ticks of 10 ms)")
+    assert panel.ring.states == {0: "captured", 1: "captured"}
+    # the raw frame and its histogram: 10 ms exposure leaves the 14-bit camera unsaturated
+    w.tabs.setCurrentIndex(1)
+    w.images.kind.setCurrentText("raw frame")
+    w.images.frame.setValue(0)  # the white frame
+    assert w.images.current is not None and w.images.current.shape == (1024, 1280)
+    assert w.images.saturated == 0.0
+    SHOTS.mkdir(parents=True, exist_ok=True)
+    w.images.frame.setValue(8)  # a 128 px fringe of the captured view, with its histogram
+    w.screenshot(SHOTS / "session.png")
+    w.tabs.setCurrentIndex(0)
+
+    meter = StallMeter()
+    meter.start()
+    with qtbot.waitSignal(panel.process_finished, timeout=90000):
+        panel.process_button.click()
+    meter.stop()
+    qtbot.waitUntil(lambda: not panel.is_busy, timeout=5000)
+    print(f"longest event-loop stall while processing 2 views (worker process, clouds shown "
+          f"at the end): {1000 * meter.max_gap:.0f} ms")
+    assert panel.ring.states == {0: "processed", 1: "processed"}
+    assert w.viewport.actor_names() == ["view_000", "view_001"]
+    assert {"view_000", "view_001"} <= set(w.viewport.plotter.renderer.actors)
+    cloud = w.viewport.dataset("view_000")
+    assert cloud.n_points > 10000 and "intensity" in cloud.array_names
+    # the clouds sit around the turntable axis (object frame of view 0): within the bunny's
+    # extent of it, which is well under 300 mm on this rig
+    c = np.array([0.0, 0.0, 1100.0])
+    assert np.median(np.linalg.norm(np.asarray(cloud.points) - c, axis=1)) < 300
+    text = w.viewport.pick(np.asarray(cloud.points[0]))
+    assert text.startswith("view_000: x ") and "intensity" in text
+    w.viewport.set_standard_view("isometric")
+    w.viewport.reset_view()
+    w.viewport.screenshot(SHOTS / "viewport.png")
+    w.screenshot(SHOTS / "window_viewport.png")
+
+    # maps of the processed view, a profile and its spectrum
+    w.tabs.setCurrentIndex(1)
+    panel.select_view(0)
+    w.images.kind.setCurrentText("unwrapped phase")
+    unwrapped = w.images.current
+    assert unwrapped is not None and np.isfinite(unwrapped).any()
+    # the profile along the longest valid run of the middle row
+    row = 512
+    ok = np.isfinite(unwrapped[row])
+    runs, start = [], None
+    for col, good in enumerate(np.append(ok, False)):
+        if good and start is None:
+            start = col
+        elif not good and start is not None:
+            runs.append((col - start, start, col - 1))
+            start = None
+    n, c0, c1 = max(runs)
+    assert n > 100
+    w.images.kind.setCurrentText("wrapped phase")
+    w.images.set_profile((float(c0), float(row)), (float(c1), float(row)))
+    f, a = w.images.spectrum
+    # A wrapped phase is a sawtooth whose fundamental is the fringe frequency along the
+    # line, |dPhi/du| / (2 pi); the unwrapped phase of the same view gives its local range.
+    slope = np.abs(np.diff(unwrapped[row, c0:c1 + 1])) / (2 * np.pi)
+    lo, hi = np.percentile(slope, [5, 95])
+    bin_width = f[1]  # 1 / n: the spectrum's resolution
+    peak = f[1 + int(np.argmax(a[1:]))]
+    assert lo - bin_width <= peak <= hi + bin_width, (peak, lo, hi)
+    w.screenshot(SHOTS / "images.png")
+    # the default graph, run from the editor's button on the open session's selected view
+    w.tabs.setCurrentIndex(2)
+    meter = StallMeter()
+    meter.start()
+    with qtbot.waitSignal(w.editor.run_finished, timeout=60000):
+        w.editor.run_button.click()
+    meter.stop()
+    print(f"longest event-loop stall during a graph run in the editor (worker thread): "
+          f"{1000 * meter.max_gap:.0f} ms")
+    qtbot.waitUntil(lambda: not w.editor.is_running, timeout=5000)
+    assert all(w.editor.node_state(n)[0] == "done" for n in w.editor.graph.node_ids)
+    assert "graph_result" in w.viewport.actor_names()
+    # the same view, frames and graph as the panel's processing: the same points as its PLY
+    from fringescan.processing.session import read_ply
+
+    ply = read_ply(session / "view_000" / "results" / "points.ply")
+    assert w.viewport.dataset("graph_result").n_points == len(ply["x"])
+    w.editor.fit_view()
+    w.screenshot(SHOTS / "window_graph.png")
+    w.viewport.remove("graph_result")
+
+    # export what is shown
+    out = w.viewport.export("view_000", tmp_path / "view_000.ply")
+    import pyvista as pv
+
+    assert pv.read(out).n_points == cloud.n_points
+
+    # save the project, reopen it in a new window, find the same state
+    w.tabs.setCurrentIndex(0)
+    proj = w.save_project(tmp_path / "p.fsproj")
+    before = w.project().to_dict()
+    assert settings.value("recent_projects")[0] == str(proj.resolve())
+    w.close()
+    w2 = _window(qtbot, settings)
+    try:
+        w2.open_project(proj)
+        assert w2.project().to_dict() == before
+        assert w2.viewport.actor_names() == ["view_000", "view_001"]
+        assert w2.session_panel.ring.states == {0: "processed", 1: "processed"}
+        assert w2.recent.paths()[0] == str(proj.resolve())
+    finally:
+        w2.close()
+
+
+def test_rescan_reproduces_the_view_and_cancel_keeps_frames(window, qtbot, tmp_path):
+    from fringescan.processing.session import Session, read_image
+
+    panel = window.session_panel
+    panel.set_settings(panel.settings().__class__(object="sphere", protocol="demo", views=2,
+                                                  step_deg=180.0))
+    panel.folder.setText(str(tmp_path / "s"))
+    # cancel during the first view: finished frames stay, the view stays missing
+    failed = []
+    panel.work_failed.connect(failed.append)
+    assert panel.capture()
+    qtbot.waitUntil(lambda: panel.progress.value() > 0, timeout=20000)
+    panel.cancel()
+    qtbot.waitUntil(lambda: not panel.is_busy, timeout=20000)
+    assert failed == ["capture cancelled"]
+    s = Session.open(tmp_path / "s")
+    assert s.missing_frames()  # not complete
+    # resume completes it
+    with qtbot.waitSignal(panel.capture_finished, timeout=60000):
+        panel.capture()
+    qtbot.waitUntil(lambda: not panel.is_busy, timeout=5000)
+    assert panel.ring.states == {0: "captured", 1: "captured"}
+    first = read_image(Session.open(tmp_path / "s").frame_path(1, 5))
+    # rescan view 1: the per-frame seeds make the new frames identical
+    panel.select_view(1)
+    with qtbot.waitSignal(panel.capture_finished, timeout=60000):
+        panel.rescan_button.click()
+    qtbot.waitUntil(lambda: not panel.is_busy, timeout=5000)
+    again = read_image(Session.open(tmp_path / "s").frame_path(1, 5))
+    assert np.array_equal(first, again)
+    assert panel.ring.states[1] == "captured"
+
+
+def test_viewport_shows_meshes_with_scalars_and_texture(window):
+    import pyvista as pv
+
+    vp = window.viewport
+    sphere = pv.Sphere(radius=50.0, center=(-120.0, 0, 1100), theta_resolution=60,
+                       phi_resolution=60)
+    # a deviation map in mm, as a stitched mesh compared with its CAD would carry
+    sphere["deviation"] = 0.05 * np.asarray(sphere.points)[:, 1] / 50.0
+    vp.show_mesh(sphere, name="deviation_mesh", scalars="deviation")
+    assert "deviation_mesh" in vp.plotter.renderer.actors
+    assert "deviation (mm)" in vp.plotter.scalar_bars
+    with pytest.raises(ValueError, match="no array 'uncertainty'"):
+        vp.show_mesh(sphere, name="x", scalars="uncertainty")
+
+    # the rig's bunny, textured with a checker image through planar texture coordinates
+    from fringescan.devices.virtual import load_mesh
+
+    o3 = load_mesh("bunny")
+    v = np.asarray(o3.vertices)
+    f = np.asarray(o3.triangles)
+    bunny = pv.PolyData(v + [80.0, 0, 1100.0], np.hstack([np.full((len(f), 1), 3), f]))
+    bunny = bunny.texture_map_to_plane()
+    checker = ((np.indices((256, 256)) // 32).sum(axis=0) % 2 * 155 + 100).astype(np.uint8)
+    vp.add_mesh(bunny, name="textured_bunny", texture=np.dstack([checker] * 3))
+    actor = vp.plotter.renderer.actors["textured_bunny"]
+    assert actor.texture is not None
+    with pytest.raises(ValueError, match="texture coordinates"):
+        vp.show_mesh(pv.PolyData(v), name="y", texture=np.dstack([checker] * 3))
+    vp.reset_view()
+    vp.screenshot(SHOTS / "viewport_mesh.png")
+    vp.remove("deviation_mesh")
+    assert vp.actor_names() == ["textured_bunny"]
+
+
+def test_gui_subcommand_and_project_refusals(tmp_path):
+    import argparse
+    import json
+
+    from fringescan.app.cli_gui import add_commands, cmd_gui
+    from fringescan.app.project import load_project
+
+    ap = argparse.ArgumentParser(prog="fringescan")
+    add_commands(ap.add_subparsers())
+    args = ap.parse_args(["gui", "p.fsproj"])
+    assert args.func is cmd_gui and args.project == "p.fsproj"
+    bad = tmp_path / "new.fsproj"
+    bad.write_text(json.dumps({"format": "fringescan-project", "version": 99}))
+    with pytest.raises(ValueError, match="new.fsproj: project format version 99 is newer"):
+        load_project(bad)
+    (tmp_path / "x.fsproj").write_text("{not json")
+    with pytest.raises(ValueError, match="x.fsproj: not valid JSON"):
+        load_project(tmp_path / "x.fsproj")
