@@ -22,7 +22,10 @@ from PySide6.QtCore import Qt
 from fringescan.plugins.graph import Graph, Node, Param, Port
 from fringescan.plugins.registry import Registry
 
-SHOTS = Path(__file__).resolve().parents[2] / "docs" / "screenshots"
+# Screenshots of the main states land in out/screenshots (git-ignored) on every run;
+# docs/screenshots holds the copies the README shows (refresh them from there).
+SHOTS = Path(os.environ.get("FRINGESCAN_SCREENSHOTS",
+                            Path(__file__).resolve().parents[2] / "out" / "screenshots"))
 
 
 class SlowNode(Node):

@@ -24,7 +24,10 @@ from pathlib import Path
 import numpy as np
 from PySide6.QtCore import QSettings, QTimer
 
-SHOTS = Path(__file__).resolve().parents[2] / "docs" / "screenshots"
+# Screenshots of the main states land in out/screenshots (git-ignored) on every run;
+# docs/screenshots holds the copies the README shows (refresh them from there).
+SHOTS = Path(os.environ.get("FRINGESCAN_SCREENSHOTS",
+                            Path(__file__).resolve().parents[2] / "out" / "screenshots"))
 
 
 class StallMeter:
