@@ -363,9 +363,10 @@ def build_parser() -> argparse.ArgumentParser:
     pr = sub.add_parser("protocols", help="list the built-in pattern protocols")
     pr.set_defaults(func=cmd_protocols)
 
-    from fringescan.app import cli_calibrate, cli_gui
+    from fringescan.app import cli_calibrate, cli_gui, cli_stitch
 
     cli_calibrate.add_commands(sub)
+    cli_stitch.add_commands(sub)
     cli_gui.add_commands(sub)
     return ap
 
@@ -387,7 +388,7 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         return int(args.func(args) or 0)
-    except (SessionError, FileNotFoundError, ValueError) as exc:
+    except (SessionError, OSError, ValueError) as exc:
         return _fail(str(exc))
     except Exception as exc:  # graph errors name the failing node
         from fringescan.plugins.graph import GraphError

@@ -1,0 +1,430 @@
+"""Writers of meshes for other software: STL, PLY, OBJ+MTL, GLB and STEP, each with provenance.
+
+Every ``write_*`` function writes through a temporary file in the target
+folder and a rename (:func:`fringescan.processing.session.atomic_write_bytes`):
+a read-only, full or missing location fails with an ``OSError`` naming the
+path and leaves no partial file. Every export also writes a provenance
+sidecar ``<file>.json`` (:func:`write_provenance`). Lengths are mm.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import struct
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from fringescan.processing.meshing import Mesh, mesh_properties
+from fringescan.processing.session import _software_version, atomic_write_bytes
+
+__all__ = ["FORMATS", "export_mesh", "file_sha256", "stl_bytes", "ply_bytes", "glb_bytes",
+           "obj_text", "write_provenance", "write_step", "read_step_properties"]
+
+FORMATS = ("stl", "ply", "obj", "glb", "step")
+
+
+def _check_target(path: Path) -> None:
+    if not path.parent.is_dir():
+        raise OSError(f"cannot write {path}: the folder {path.parent} does not exist")
+    if not os.access(path.parent, os.W_OK):
+        raise OSError(f"cannot write {path}: the folder {path.parent} is not writable")
+
+
+def _normals(mesh: Mesh) -> np.ndarray:
+    v, f = mesh.vertices, mesh.triangles
+    n = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+    ln = np.linalg.norm(n, axis=1, keepdims=True)
+    return np.divide(n, ln, out=np.zeros_like(n), where=ln > 0)
+
+
+def stl_bytes(mesh: Mesh) -> bytes:
+    """Binary STL of a mesh (float32, facet normals from the winding).
+
+    Examples
+    --------
+    >>> v = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0]], float)
+    >>> len(stl_bytes(Mesh(v, np.array([[0, 1, 2]]))))
+    134
+    """
+    f = mesh.triangles
+    rec = np.zeros(len(f), dtype=[("n", "<f4", 3), ("v", "<f4", (3, 3)), ("a", "<u2")])
+    rec["n"] = _normals(mesh)
+    rec["v"] = mesh.vertices[f]
+    header = f"fringescan {_software_version()} binary STL, units mm".encode()[:80].ljust(80, b" ")
+    return header + struct.pack("<I", len(f)) + rec.tobytes()
+
+
+def ply_bytes(mesh: Mesh) -> bytes:
+    """Binary little-endian PLY of a mesh with normals and 8-bit colours when present.
+
+    Examples
+    --------
+    >>> v = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0]], float)
+    >>> ply_bytes(Mesh(v, np.array([[0, 1, 2]]))).startswith(b"ply")
+    True
+    """
+    v = mesh.vertices
+    fields = [("x", "<f4"), ("y", "<f4"), ("z", "<f4")]
+    if mesh.vertex_normals is not None:
+        fields += [("nx", "<f4"), ("ny", "<f4"), ("nz", "<f4")]
+    if mesh.vertex_colors is not None:
+        fields += [("red", "u1"), ("green", "u1"), ("blue", "u1")]
+    data = np.empty(len(v), dtype=fields)
+    for i, k in enumerate("xyz"):
+        data[k] = v[:, i]
+    if mesh.vertex_normals is not None:
+        for i, k in enumerate(("nx", "ny", "nz")):
+            data[k] = mesh.vertex_normals[:, i]
+    if mesh.vertex_colors is not None:
+        c = np.round(np.clip(np.nan_to_num(mesh.vertex_colors, nan=0.5), 0, 1) * 255)
+        for i, k in enumerate(("red", "green", "blue")):
+            data[k] = c[:, i].astype(np.uint8)
+    faces = np.empty(len(mesh.triangles), dtype=[("n", "u1"), ("i", "<i4", 3)])
+    faces["n"] = 3
+    faces["i"] = mesh.triangles
+    names = {"<f4": "float", "u1": "uchar"}
+    header = ["ply", "format binary_little_endian 1.0",
+              f"comment fringescan {_software_version()} (units: mm)", f"element vertex {len(v)}"]
+    header += [f"property {names[t]} {n}" for n, t in fields]
+    header += [f"element face {len(faces)}", "property list uchar int vertex_indices",
+               "end_header"]
+    return ("\n".join(header) + "\n").encode("ascii") + data.tobytes() + faces.tobytes()
+
+
+def obj_text(mesh: Mesh, mtl_name: str, material: str = "fringescan") -> str:
+    """Wavefront OBJ text referring to the material file ``mtl_name``.
+
+    Vertex colours, where present, follow the coordinates (``v x y z r g b``,
+    a common extension read by trimesh, MeshLab and Open3D).
+
+    Examples
+    --------
+    >>> v = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0]], float)
+    >>> obj_text(Mesh(v, np.array([[0, 1, 2]])), "m.mtl").splitlines()[-1]
+    'f 1//1 2//2 3//3'
+    """
+    lines = [f"# fringescan {_software_version()}, units mm", f"mtllib {mtl_name}",
+             f"o {material}"]
+    v = mesh.vertices
+    if mesh.vertex_colors is not None:
+        c = np.clip(np.nan_to_num(mesh.vertex_colors, nan=0.5), 0, 1)
+        lines += [f"v {a:.6f} {b:.6f} {d:.6f} {r:.4f} {g:.4f} {bl:.4f}"
+                  for (a, b, d), (r, g, bl) in zip(v, c, strict=True)]
+    else:
+        lines += [f"v {a:.6f} {b:.6f} {d:.6f}" for a, b, d in v]
+    n = mesh.vertex_normals
+    if n is None:
+        n = np.zeros_like(v)
+        np.add.at(n, mesh.triangles.ravel(), np.repeat(_normals(mesh), 3, axis=0))
+        ln = np.linalg.norm(n, axis=1, keepdims=True)
+        n = np.divide(n, ln, out=np.zeros_like(n), where=ln > 0)
+    lines += [f"vn {a:.6f} {b:.6f} {d:.6f}" for a, b, d in n]
+    lines.append(f"usemtl {material}")
+    lines += [f"f {a}//{a} {b}//{b} {c}//{c}" for a, b, c in mesh.triangles + 1]
+    return "\n".join(lines) + "\n"
+
+
+def glb_bytes(mesh: Mesh) -> bytes:
+    """glTF 2.0 binary (GLB): positions, normals, vertex colours and indices.
+
+    The glTF unit is the metre; the positions are scaled by 1e-3 so that viewers
+    show the object at its true size.
+
+    Examples
+    --------
+    >>> v = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0]], float)
+    >>> glb_bytes(Mesh(v, np.array([[0, 1, 2]])))[:4]
+    b'glTF'
+    """
+    pos = (mesh.vertices * 1e-3).astype("<f4")
+    idx = mesh.triangles.astype("<u4").ravel()
+    blobs, views, accessors = [], [], []
+    offset = 0
+
+    def add(arr: np.ndarray, target: int, acc: dict) -> int:
+        nonlocal offset
+        b = arr.tobytes()
+        pad = (-len(b)) % 4
+        views.append({"buffer": 0, "byteOffset": offset, "byteLength": len(b), "target": target})
+        blobs.append(b + b"\0" * pad)
+        offset += len(b) + pad
+        acc["bufferView"] = len(views) - 1
+        accessors.append(acc)
+        return len(accessors) - 1
+
+    attrs = {"POSITION": add(pos, 34962, {"componentType": 5126, "count": len(pos),
+                                          "type": "VEC3", "min": pos.min(0).tolist(),
+                                          "max": pos.max(0).tolist()})}
+    if mesh.vertex_normals is not None:
+        attrs["NORMAL"] = add(mesh.vertex_normals.astype("<f4"), 34962,
+                              {"componentType": 5126, "count": len(pos), "type": "VEC3"})
+    if mesh.vertex_colors is not None:
+        c = np.clip(np.nan_to_num(mesh.vertex_colors, nan=0.5), 0, 1).astype("<f4")
+        attrs["COLOR_0"] = add(c, 34962, {"componentType": 5126, "count": len(pos),
+                                          "type": "VEC3"})
+    ind = add(idx, 34963, {"componentType": 5125, "count": int(idx.size), "type": "SCALAR"})
+    gltf = {"asset": {"version": "2.0", "generator": f"fringescan {_software_version()}"},
+            "scene": 0, "scenes": [{"nodes": [0]}], "nodes": [{"mesh": 0}],
+            "meshes": [{"primitives": [{"attributes": attrs, "indices": ind, "mode": 4}]}],
+            "buffers": [{"byteLength": offset}], "bufferViews": views, "accessors": accessors}
+    js = json.dumps(gltf, separators=(",", ":")).encode()
+    js += b" " * ((-len(js)) % 4)
+    bin_ = b"".join(blobs)
+    total = 12 + 8 + len(js) + 8 + len(bin_)
+    return (struct.pack("<4sII", b"glTF", 2, total) + struct.pack("<I4s", len(js), b"JSON") + js
+            + struct.pack("<I4s", len(bin_), b"BIN\0") + bin_)
+
+
+def file_sha256(path: str | os.PathLike) -> str:
+    """SHA-256 hex digest of a file (reader helper for provenance of raw frames)."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def write_provenance(path: str | os.PathLike, *, graph: Any = None, parameters: Any = None,
+                     calibration: Any = None, frame_hashes: Any = None,
+                     extra: Any = None) -> Path:
+    """Write the provenance sidecar ``<path>.json`` of an exported file (atomically).
+
+    Parameters
+    ----------
+    path : path
+        The exported file (hashed into the sidecar).
+    graph, parameters, calibration, frame_hashes, extra : JSON-serialisable, optional
+        The processing graph, the parameters of every step, the calibration
+        (e.g. ``Calibration.to_dict()``) and ``{frame: sha256}`` of the raw frames.
+
+    Returns
+    -------
+    Path
+        The sidecar's path.
+    """
+    path = Path(path)
+    doc = {"format": "fringescan-provenance", "version": 1,
+           "software": {"name": "fringescan", "version": _software_version()},
+           "file": path.name, "sha256": file_sha256(path), "graph": graph,
+           "parameters": parameters, "calibration": calibration,
+           "raw_frames_sha256": frame_hashes, "extra": extra}
+    side = path.with_name(path.name + ".json")
+    atomic_write_bytes(side, json.dumps(doc, indent=1, default=_json_default).encode())
+    return side
+
+
+def _json_default(o: Any) -> Any:
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, (np.floating, np.integer)):
+        return o.item()
+    return str(o)
+
+
+def _step_shape(mesh: Mesh) -> Any:
+    from OCP.BRep import BRep_Tool  # noqa: F401  (ensures OCP is importable)
+    from OCP.BRepBuilderAPI import (
+        BRepBuilderAPI_MakeFace,
+        BRepBuilderAPI_MakePolygon,
+        BRepBuilderAPI_MakeSolid,
+        BRepBuilderAPI_Sewing,
+    )
+    from OCP.gp import gp_Pnt
+    from OCP.ShapeFix import ShapeFix_Solid
+    from OCP.TopAbs import TopAbs_SHELL
+    from OCP.TopExp import TopExp_Explorer
+    from OCP.TopoDS import TopoDS
+
+    pts = [gp_Pnt(*map(float, p)) for p in mesh.vertices]
+    sew = BRepBuilderAPI_Sewing(1e-6)
+    for a, b, c in mesh.triangles:
+        poly = BRepBuilderAPI_MakePolygon(pts[a], pts[b], pts[c], True)
+        face = BRepBuilderAPI_MakeFace(poly.Wire(), True)
+        if face.IsDone():
+            sew.Add(face.Face())
+    sew.Perform()
+    sewn = sew.SewedShape()
+    exp = TopExp_Explorer(sewn, TopAbs_SHELL)
+    if not exp.More():
+        raise ValueError("the mesh did not sew into a shell; is it watertight?")
+    shell = TopoDS.Shell(exp.Current())
+    solid = BRepBuilderAPI_MakeSolid(shell).Solid()
+    fix = ShapeFix_Solid(solid)
+    fix.Perform()
+    return fix.Solid()
+
+
+class _QuietOCP:
+    """Silence OpenCascade's default messenger (it prints transfer statistics)."""
+
+    def __enter__(self) -> None:
+        from OCP.Message import Message, Message_Gravity
+
+        ps = Message.DefaultMessenger_s().Printers()
+        self._saved = []
+        for i in range(1, ps.Size() + 1):
+            p = ps.Value(i)
+            self._saved.append((p, p.GetTraceLevel()))
+            p.SetTraceLevel(Message_Gravity.Message_Fail)
+
+    def __exit__(self, *exc: object) -> None:
+        for p, level in self._saved:
+            p.SetTraceLevel(level)
+
+
+def write_step(path: str | os.PathLike, mesh: Mesh) -> None:
+    """Write a faceted solid (one planar face per triangle) as STEP AP214 (atomically).
+
+    Parameters
+    ----------
+    path : path
+        Target ``.step`` file.
+    mesh : Mesh
+        A watertight mesh, decimated first (each triangle becomes a B-rep face;
+        a few thousand faces keep CAD systems responsive).
+
+    Raises
+    ------
+    ValueError
+        If the mesh is not watertight.
+    OSError
+        If the target cannot be written.
+
+    Notes
+    -----
+    Faces from ``BRepBuilderAPI_MakePolygon``/``MakeFace``, sewn with
+    ``BRepBuilderAPI_Sewing`` into a shell, closed into a solid
+    (``BRepBuilderAPI_MakeSolid`` + ``ShapeFix_Solid``), written by
+    ``STEPControl_Writer`` in millimetres.
+    """
+    from OCP.IFSelect import IFSelect_RetDone
+    from OCP.Interface import Interface_Static
+    from OCP.STEPControl import STEPControl_AsIs, STEPControl_Writer
+
+    path = Path(path)
+    _check_target(path)
+    if not mesh_properties(mesh)["watertight"]:
+        raise ValueError("STEP export needs a watertight mesh (every edge shared by two "
+                         "triangles); mesh with fill_holes=True first")
+    solid = _step_shape(mesh)
+    quiet = _QuietOCP()
+    w = STEPControl_Writer()
+    Interface_Static.SetCVal_s("write.step.unit", "MM")
+    with quiet:
+        w.Transfer(solid, STEPControl_AsIs)
+    fd, tmp = tempfile.mkstemp(prefix="." + path.name + ".", suffix=".tmp", dir=path.parent)
+    os.close(fd)
+    try:
+        with quiet:
+            ok = w.Write(tmp) == IFSelect_RetDone
+        if not ok:
+            raise OSError(f"OpenCascade could not write {path}")
+        # One place owns atomic writes (and their file permissions).
+        atomic_write_bytes(path, Path(tmp).read_bytes())
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+
+
+def read_step_properties(path: str | os.PathLike) -> dict:
+    """Read a STEP file back with OpenCascade: volume (mm^3), area (mm^2), solids, faces.
+
+    Raises
+    ------
+    OSError
+        If the file cannot be read as STEP.
+    """
+    from OCP.BRepGProp import BRepGProp
+    from OCP.GProp import GProp_GProps
+    from OCP.IFSelect import IFSelect_RetDone
+    from OCP.STEPControl import STEPControl_Reader
+    from OCP.TopAbs import TopAbs_FACE, TopAbs_SOLID
+    from OCP.TopExp import TopExp_Explorer
+
+    r = STEPControl_Reader()
+    with _QuietOCP():
+        if r.ReadFile(str(path)) != IFSelect_RetDone:
+            raise OSError(f"{path} is not a readable STEP file")
+        r.TransferRoots()
+    shape = r.OneShape()
+    vp, sp = GProp_GProps(), GProp_GProps()
+    BRepGProp.VolumeProperties_s(shape, vp)
+    BRepGProp.SurfaceProperties_s(shape, sp)
+
+    def count(kind: Any) -> int:
+        e, k = TopExp_Explorer(shape, kind), 0
+        while e.More():
+            k += 1
+            e.Next()
+        return k
+
+    return {"volume_mm3": float(vp.Mass()), "area_mm2": float(sp.Mass()),
+            "solids": count(TopAbs_SOLID), "faces": count(TopAbs_FACE)}
+
+
+def export_mesh(path: str | os.PathLike, mesh: Mesh, fmt: str | None = None, *,
+                provenance: dict | None = None) -> list[Path]:
+    """Write ``mesh`` as STL, PLY, OBJ (+MTL), GLB or STEP, plus its provenance sidecar.
+
+    Parameters
+    ----------
+    path : path
+        Target file; its folder must exist and be writable.
+    mesh : Mesh
+        In mm.
+    fmt : {"stl", "ply", "obj", "glb", "step"}, optional
+        Default: from the suffix.
+    provenance : dict, optional
+        Keyword arguments of :func:`write_provenance` (``graph``,
+        ``parameters``, ``calibration``, ``frame_hashes``, ``extra``).
+
+    Returns
+    -------
+    list of Path
+        The files written (the sidecar last).
+
+    Raises
+    ------
+    ValueError
+        On an unknown format or an empty mesh.
+    OSError
+        If the folder is missing or not writable (nothing is left behind).
+
+    Examples
+    --------
+    >>> import tempfile, pathlib
+    >>> v = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0]], float)
+    >>> d = pathlib.Path(tempfile.mkdtemp())
+    >>> [p.name for p in export_mesh(d / "t.stl", Mesh(v, np.array([[0, 1, 2]])))]
+    ['t.stl', 't.stl.json']
+    """
+    path = Path(path)
+    fmt = (fmt or path.suffix.lstrip(".")).lower()
+    if fmt == "stp":
+        fmt = "step"
+    if fmt not in FORMATS:
+        raise ValueError(f"unknown export format '{fmt}': use one of {', '.join(FORMATS)}")
+    if len(mesh.triangles) == 0:
+        raise ValueError("the mesh has no triangles; nothing to export")
+    _check_target(path)
+    written = [path]
+    if fmt == "stl":
+        atomic_write_bytes(path, stl_bytes(mesh))
+    elif fmt == "ply":
+        atomic_write_bytes(path, ply_bytes(mesh))
+    elif fmt == "glb":
+        atomic_write_bytes(path, glb_bytes(mesh))
+    elif fmt == "obj":
+        mtl = path.with_suffix(".mtl")
+        atomic_write_bytes(mtl, b"newmtl fringescan\nKa 1 1 1\nKd 0.8 0.8 0.8\nKs 0 0 0\nd 1\n")
+        atomic_write_bytes(path, obj_text(mesh, mtl.name).encode())
+        written.append(mtl)
+    else:
+        write_step(path, mesh)
+    written.append(write_provenance(path, **(provenance or {})))
+    return written
