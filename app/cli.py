@@ -55,6 +55,8 @@ def cmd_scan(args: argparse.Namespace) -> int:
     from fringescan.processing.session import Calibration, Session, SessionError
 
     out = Path(args.output)
+    if args.rescan is not None:
+        args.resume = True
     if args.resume:
         session = Session.open(out)
         dev = session.manifest.get("device", {})
@@ -63,6 +65,9 @@ def cmd_scan(args: argparse.Namespace) -> int:
         obj, seed = dev["object"], int(dev["seed"])
         config = RigConfig.from_dict(dev["config"])
         protocol = session.protocol
+        if args.rescan is not None:
+            removed = session.discard_view(args.rescan)
+            print(f"rescanning view {args.rescan} of {out} ({removed} old frames removed)")
         print(f"resuming {out}: {len(session.missing_frames())} frames missing")
     else:
         if args.object not in available_meshes() and not Path(args.object).is_file():
@@ -103,6 +108,13 @@ def cmd_scan(args: argparse.Namespace) -> int:
     specs = protocol.frames()
     total = sum(1 for _, vid, _ in views for i in range(len(specs))
                 if not session.frame_done(vid, i))
+    turntable = None
+    if args.turntable == "manual":
+        from fringescan.devices.manual import ManualTurntable
+
+        turntable = ManualTurntable(config.turntable_axis_point_mm,
+                                    config.turntable_axis_direction)
+        turntable.open()
     bar = TqdmProgress(f"scan {out.name}", disable=args.quiet)
     done = 0
     t0 = time.time()
@@ -115,13 +127,18 @@ def cmd_scan(args: argparse.Namespace) -> int:
                 rig_ref = VirtualRig(mesh="plane", config=config, rng=seed)
                 target = rig_ref
             else:
+                if turntable is not None:  # the user turns the object and confirms
+                    turntable.rotate_to(float(angle))
                 rig.set_turntable(float(angle))
                 target = rig
             for i, spec in enumerate(specs):
                 if session.frame_done(vid, i):
                     continue
-                # A per-frame seed makes a resumed capture identical to an uninterrupted one.
-                target.rng = np.random.default_rng([seed, 0 if vid == "reference" else vid + 1, i])
+                # A per-frame seed makes a resumed capture identical to an uninterrupted one;
+                # a rescan is a new capture (its count enters the seed).
+                key = [seed, 0 if vid == "reference" else vid + 1, i]
+                rescans = session._view(vid).get("rescans", 0)
+                target.rng = np.random.default_rng(key + [rescans] if rescans else key)
                 image = target.render(protocol.pattern(spec, size=size))
                 session.write_frame(vid, i, image, {"exposure_ms": protocol.timing().exposure_ms})
                 done += 1
@@ -318,13 +335,17 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--object", default="bunny",
                    help="built-in mesh (bunny, plane, sphere, cylinder, step_gauge) or a mesh file "
                         "in millimetres (default: bunny)")
-    s.add_argument("--views", type=int, default=4,
-                   help="number of turntable views (default: 4)")
-    s.add_argument("--step-deg", type=float, default=90.0,
-                   help="turntable rotation between views, degrees (default: 90; the thesis: 30)")
-    s.add_argument("--protocol", default="demo",
-                   help="pattern protocol (see `fringescan protocols`; default: demo, 4 steps at "
-                        "2048/128/16 px; the thesis's is thesis-sculpture)")
+    s.add_argument("--views", type=int, default=12,
+                   help="number of turntable views (default: 12, the thesis's sculpture)")
+    s.add_argument("--step-deg", type=float, default=30.0,
+                   help="turntable rotation between views, degrees (default: 30)")
+    s.add_argument("--protocol", default="thesis-sculpture",
+                   help="pattern protocol (see `fringescan protocols`; default: "
+                        "thesis-sculpture, 16 steps at 2048 and 512...4 px, 146 frames a view; "
+                        "'demo' is 4 steps at 2048/128/16 px, 14 frames)")
+    s.add_argument("--turntable", choices=("virtual", "manual"), default="virtual",
+                   help="virtual: the rig turns the object; manual: you are asked to turn it "
+                        "and confirm before each view (default: virtual)")
     s.add_argument("--gamma", type=float, default=None,
                    help="projector gamma of the virtual projector (default: 1.0, linear)")
     s.add_argument("--reference-plane", action="store_true",
@@ -333,6 +354,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--resume", action="store_true",
                    help="continue an interrupted capture in OUTPUT (settings come from its "
                         "manifest)")
+    s.add_argument("--rescan", type=int, default=None, metavar="VIEW",
+                   help="capture view VIEW of OUTPUT again, replacing its frames and "
+                        "discarding its results")
     s.add_argument("--quiet", action="store_true", help="no progress bar")
     s.set_defaults(func=cmd_scan)
 
@@ -384,11 +408,12 @@ def main(argv: list[str] | None = None) -> int:
     if not getattr(args, "func", None):
         parser.print_help()
         return EXIT_USAGE
+    from fringescan.devices.base import DeviceError
     from fringescan.processing.session import SessionError
 
     try:
         return int(args.func(args) or 0)
-    except (SessionError, OSError, ValueError) as exc:
+    except (SessionError, OSError, ValueError, DeviceError) as exc:
         return _fail(str(exc))
     except Exception as exc:  # graph errors name the failing node
         from fringescan.plugins.graph import GraphError

@@ -824,9 +824,13 @@ NODES: list[type[Node]] = [
 def _registry() -> Any:
     from fringescan.plugins.registry import Registry
 
+    from fringescan.plugins.calibration_nodes import NODES as CALIBRATION_NODES
+
     reg = Registry()
     for cls in NODES:
         reg.register(cls, origin="builtin")
+    for cls in CALIBRATION_NODES:  # the shipped graphs use geometry.point_uncertainty
+        reg.register(cls, origin="calibration")
     return reg
 
 
@@ -838,6 +842,7 @@ def _triangulation_chain(phase_set: dict, clean: dict) -> Graph:
     g.add_node("geometry.projector_coordinate", node_id="projector")
     g.add_node("geometry.triangulate", node_id="triangulate")
     g.add_node("geometry.clean_cloud", clean, node_id="clean")
+    g.add_node("geometry.point_uncertainty", node_id="uncertainty")
     g.add_node("io.write_ply", node_id="write")
     for src, dst in [
         ("source.frames", "phase.frames"),
@@ -849,11 +854,16 @@ def _triangulation_chain(phase_set: dict, clean: dict) -> Graph:
         ("phase.modulation", "triangulate.modulation"),
         ("phase.intensity", "triangulate.intensity"),
         ("triangulate.points", "clean.points"),
-        ("clean.points", "write.points"),
+        ("clean.points", "uncertainty.points"),
+        ("projector.projector_coord", "uncertainty.projector_coord"),
+        ("phase.modulation", "uncertainty.modulation"),
+        ("source.calibration", "uncertainty.calibration"),
+        ("source.frames", "uncertainty.frames"),
+        ("uncertainty.points", "write.points"),
         ("source.frames", "write.frames"),
     ]:
         g.connect(src, dst)
-    g.add_output("clean.points")
+    g.add_output("uncertainty.points")
     g.add_output("write.path")
     return g
 

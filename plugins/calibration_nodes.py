@@ -119,9 +119,10 @@ class PointUncertaintyNode(Node):
     )
     outputs = (Port("points", "points", "the cloud with per-point 'uncertainty' (mm)"),)
     params = (
-        Param("n_steps", "int", 4, range=(3, 256), description="phase steps of the finest period"),
-        Param("period_px", "float", 16.0, range=(1.0, 100000.0), unit="px",
-              description="finest fringe period"),
+        Param("n_steps", "int", None, range=(3, 256), optional=True,
+              description="phase steps of the finest period; default: from the frames"),
+        Param("period_px", "float", None, range=(1.0, 100000.0), unit="px", optional=True,
+              description="finest fringe period; default: from the frames"),
         Param("noise_counts", "float", None, range=(0.0, 1e6), unit="counts", optional=True,
               description="intensity noise per frame; default: estimated from the residuals "
                           "of the finest stack (needs the frames input, N >= 4)"),
@@ -138,16 +139,23 @@ class PointUncertaintyNode(Node):
         cloud, pc, cal = inputs["points"], inputs["projector_coord"], inputs["calibration"]
         b = np.asarray(inputs["modulation"], np.float64)
         noise = params["noise_counts"]
-        if noise is None:
-            frames = inputs.get("frames")
-            if frames is None:
-                raise ValueError("set noise_counts or connect the frames input to estimate "
-                                 "the intensity noise")
+        n_steps, period = params["n_steps"], params["period_px"]
+        frames = inputs.get("frames")
+        stack = None
+        if frames is not None:
             keys = [k for k in frames["stacks"] if k[0] == pc["axis"]]
             if not keys:
                 raise ValueError(f"the frames hold no stacks along axis {pc['axis']!r}")
-            key = min(keys, key=lambda k: k[1])
+            key = min(keys, key=lambda k: k[1])  # the finest period
             stack = np.asarray(frames["stacks"][key], np.float64)
+            n_steps = stack.shape[0] if n_steps is None else n_steps
+            period = float(key[1]) if period is None else period
+        if n_steps is None or period is None:
+            raise ValueError("set n_steps and period_px or connect the frames input")
+        if noise is None:
+            if stack is None:
+                raise ValueError("set noise_counts or connect the frames input to estimate "
+                                 "the intensity noise")
             from fringescan.processing.phase import phase_from_equal_steps
 
             r = phase_from_equal_steps(stack)
@@ -159,7 +167,7 @@ class PointUncertaintyNode(Node):
         valid = np.asarray(cloud.get("valid", np.ones(b.shape, bool)), bool)
         coord = np.where(valid, pc["coord"], np.nan)
         pu = point_uncertainty(cal["camera"], cal["projector"], coord, b, noise,
-                               params["n_steps"], params["period_px"], axis=pc["axis"],
+                               n_steps, period, axis=pc["axis"],
                                calibration_sigma_px=params["calibration_sigma_px"])
         out = dict(cloud)
         out["uncertainty"] = pu.sigma_mm

@@ -622,6 +622,31 @@ class Session:
         v["status"] = "captured"
         self.save_manifest()
 
+    def discard_view(self, view: int | str) -> int:
+        """Remove a view's frames and results so it can be captured again (a rescan).
+
+        The view keeps its place and angle in the manifest; its ``rescans`` count
+        goes up and its status becomes ``missing``. Returns the number of frames
+        removed.
+        """
+        v = self._view(view)
+        removed = 0
+        for f in v["frames"]:
+            p = self.root / v["folder"] / f["file"]
+            if p.is_file():
+                p.unlink()
+                removed += 1
+        results = self.results_dir(view)
+        if results.is_dir():
+            for p in results.iterdir():
+                if p.is_file():
+                    p.unlink()
+        v.pop("results", None)
+        v["status"] = "missing"
+        v["rescans"] = int(v.get("rescans", 0)) + 1
+        self.save_manifest()
+        return removed
+
     def missing_frames(self, view: int | str | None = None) -> list[Path]:
         """Paths of planned frames that are not on disk (all views if ``view`` is None)."""
         views = [self._view(view)] if view is not None else list(self.views)

@@ -110,7 +110,7 @@ def test_shipped_graph_chains():
     graphs = {n: Graph.load(builtin.graphs_dir() / f"{n}.json") for n in GRAPH_NAMES}
     chain = ["source.session_view", "phase.phase_set", "unwrap.temporal",
              "geometry.projector_coordinate", "geometry.triangulate", "geometry.clean_cloud",
-             "io.write_ply"]
+             "geometry.point_uncertainty", "io.write_ply"]
     for n in ("thesis-sculpture", "fast-4step"):
         g = graphs[n]
         assert [g.node_type(i) for i in g.topological_order()] == chain
@@ -197,14 +197,14 @@ def test_chain_cache_and_recapture(fake_session):
     cache = ResultCache()
     first = g.execute(cache=cache)
     again = g.execute(cache=cache)
-    # every cacheable node (5 of 7: not the source and not the writer) is a hit
-    assert cache.hits == 5
+    # every cacheable node (6 of 8: not the source and not the writer) is a hit
+    assert cache.hits == 6
     assert again["clean"]["points"]["points"] is first["clean"]["points"]["points"]
     # a re-capture into the same session path: new frames -> new results downstream
     rng = np.random.default_rng(8)
     fake_session.views[0] = {("x", p): fringe_stack(p, N_STEPS, rng) for p in PERIODS}
     third = g.execute(cache=cache)
-    assert cache.hits == 5
+    assert cache.hits == 6
     assert not np.array_equal(third["phase"]["phase_set"]["wrapped"][-1],
                               first["phase"]["phase_set"]["wrapped"][-1])
 
@@ -283,7 +283,9 @@ def test_node_errors_name_the_node(fake_session):
 
 def test_write_ply_to_explicit_path(fake_session, tmp_path):
     reg = Registry()
-    for cls in builtin.NODES:
+    from fringescan.plugins.calibration_nodes import NODES as CALIBRATION_NODES
+
+    for cls in builtin.NODES + CALIBRATION_NODES:
         reg.register(cls)
     g = Graph.load(builtin.graphs_dir() / "thesis-sculpture.json", registry=reg)
     target = tmp_path / "cloud.ply"
@@ -362,9 +364,9 @@ def test_real_session_folder_and_recapture(tmp_path):
     assert manifest["views"][0]["results"]["points"] == "results/points.ply"
 
     g.execute(cache=cache)
-    assert cache.hits == 5  # same files: every cacheable node hit
+    assert cache.hits == 6  # same files: every cacheable node hit
     write_real_session(tmp_path / "s", np.random.default_rng(22))  # same folder, new frames
     again = g.execute(cache=cache)
-    assert cache.hits == 5  # nothing stale reused
+    assert cache.hits == 6  # nothing stale reused
     assert not np.array_equal(again["triangulate"]["points"]["points"],
                               out["triangulate"]["points"]["points"])

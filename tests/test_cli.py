@@ -206,3 +206,40 @@ def test_period_list_that_cannot_unwrap_is_refused(tmp_path):
     out = run_cli("process", str(root), "--quiet")
     assert out.returncode == 2
     assert "cannot unwrap" in out.stderr and "Traceback" not in out.stderr
+
+
+@pytest.mark.slow
+def test_rescan_replaces_one_view(tmp_path, capsys):
+    out = tmp_path / "s"
+    assert main(["scan", str(out), "--object", "sphere", "--views", "2", "--step-deg", "90",
+                 "--protocol", "fast-4step", "--quiet"]) == 0
+    assert main(["process", str(out), "--quiet"]) == 0
+    s = Session.open(out)
+    before = [cv2.imread(str(s.frame_path(v, 5)), cv2.IMREAD_UNCHANGED) for v in (0, 1)]
+    assert main(["scan", str(out), "--rescan", "1", "--quiet"]) == 0
+    s = Session.open(out)
+    after = [cv2.imread(str(s.frame_path(v, 5)), cv2.IMREAD_UNCHANGED) for v in (0, 1)]
+    np.testing.assert_array_equal(after[0], before[0])  # view 0 untouched
+    # view 1 is a new capture: same scene, new noise (its rescan count enters the seed)
+    assert not np.array_equal(after[1], before[1])
+    assert np.abs(after[1].astype(int) - before[1].astype(int)).mean() < 200
+    v1 = s.views[1]
+    assert v1["rescans"] == 1 and v1["status"] == "captured" and "results" not in v1
+    assert not (out / "view_001" / "results" / "points.ply").exists()
+    assert (out / "view_000" / "results" / "points.ply").exists()
+
+
+def test_manual_turntable_without_a_terminal_is_a_clear_error(tmp_path):
+    out = subprocess.run([sys.executable, "-m", "fringescan", "scan", str(tmp_path / "m"),
+                          "--object", "plane", "--views", "1", "--protocol", "fft-single",
+                          "--turntable", "manual", "--quiet"],
+                         capture_output=True, text=True, stdin=subprocess.DEVNULL, timeout=300)
+    assert out.returncode == 2
+    assert "needs a terminal" in out.stderr and "Traceback" not in out.stderr
+
+
+def test_scan_defaults_are_the_thesis_sculpture_session():
+    from fringescan.app.cli import build_parser
+
+    args = build_parser().parse_args(["scan", "out"])
+    assert (args.views, args.step_deg, args.protocol) == (12, 30.0, "thesis-sculpture")
