@@ -26,7 +26,7 @@ EXIT_USAGE = 2
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp", ".pgm")
 
 __all__ = ["add_commands", "cmd_acceptance", "cmd_camera", "cmd_stereo", "cmd_procam",
-           "cmd_check", "cmd_gamma", "cmd_virtual"]
+           "cmd_check", "cmd_gamma", "cmd_virtual", "cmd_reference_plane", "cmd_turntable"]
 
 
 def _fail(msg: str) -> int:
@@ -331,6 +331,165 @@ def cmd_virtual(args: argparse.Namespace) -> int:
     return 0
 
 
+def _find_image(folder: Path, stem: str, required: bool = True):
+    from fringescan.processing.session import read_image
+
+    hits = sorted(f for f in folder.iterdir()
+                  if f.stem.lower() == stem and f.suffix.lower() in IMAGE_SUFFIXES)
+    if not hits:
+        if required:
+            raise ValueError(f"{folder}: no image named {stem}.<{'|'.join(IMAGE_SUFFIXES)}>")
+        return None
+    return read_image(hits[0])
+
+
+def cmd_reference_plane(args: argparse.Namespace) -> int:
+    """Reference-plane (Eq. 2.5) parameters from box-pattern images (thesis chapter 5)."""
+    import json
+
+    import numpy as np
+
+    from fringescan.processing.refplane import anchor_pattern, calibrate_reference_plane
+
+    s = args.square_px
+    if s < 2:
+        raise ValueError(f"--square-px must be >= 2, got {s}")
+    truth = None
+    if args.virtual:
+        from fringescan.devices.virtual import RigConfig, VirtualRig
+        from fringescan.processing.patterns import checker_pattern
+
+        rig = VirtualRig("plane", RigConfig(), rng=args.seed)
+        cam, prj = rig.camera_model(), rig.projector_model()
+        psize = prj.size
+        box = rig.render(checker_pattern(s, size=psize))
+        anchor = rig.render(anchor_pattern(s, size=psize)[0])
+        white = rig.render(np.ones((psize[1], psize[0])))
+        cam_K, prj_K = cam.K, prj.K
+        if args.baseline_mm is None and args.mm_per_px is None:
+            args.baseline_mm = float(np.linalg.norm(rig.config.projector_center_mm))
+        truth = rig.reference_plane_parameters(args.period_px)
+    else:
+        if not args.images:
+            raise ValueError("give --images DIR (box.*, anchor.*, optional white.*) or --virtual")
+        folder = Path(args.images)
+        if not folder.is_dir():
+            raise ValueError(f"--images {folder} is not a folder")
+        if args.camera_f_px is None or args.projector_f_px is None:
+            raise ValueError("real images need --camera-f-px and --projector-f-px (lens focal "
+                             "length / pixel pitch; the thesis's projector: 15 mm)")
+        box = _find_image(folder, "box")
+        anchor = _find_image(folder, "anchor")
+        white = _find_image(folder, "white", required=False)
+        h, w = np.asarray(box).shape[:2]
+        psize = _size(args.projector_size, "--projector-size")
+        cam_K = np.array([[args.camera_f_px, 0, (w - 1) / 2], [0, args.camera_f_px, (h - 1) / 2],
+                          [0, 0, 1.0]])
+        prj_K = np.array([[args.projector_f_px, 0, (psize[0] - 1) / 2],
+                          [0, args.projector_f_px, (psize[1] - 1) / 2], [0, 0, 1.0]])
+        if (args.baseline_mm is None) == (args.mm_per_px is None):
+            raise ValueError("give exactly one scale: --baseline-mm (tape-measured) or "
+                             "--mm-per-px (a ruler on the plane, at the image centre)")
+    params, report = calibrate_reference_plane(
+        box, anchor, s, camera_K=cam_K, projector_K=prj_K, projector_size=psize,
+        period_px=args.period_px, baseline_mm=args.baseline_mm,
+        mm_per_camera_px=args.mm_per_px, white_image=white, model=args.model)
+    print(f"{report['n_squares']} squares of {s} px ({report['n_rejected']} rejected), "
+          f"rectifying RMS {report['rms_px']:.4f} px, spacing std "
+          f"{report['spacing_std_px']:.4f} px (thesis 0.75 px)")
+    print(f"L {params['L_mm']:.3f} mm, D {params['D_mm']:.3f} mm, f0 "
+          f"{params['f0_per_mm']:.6f} /mm ({1 / params['f0_per_mm']:.3f} mm per "
+          f"{args.period_px:g} px fringe), phase sign {params['phase_sign']}, "
+          f"{params['mm_per_camera_px']:.4f} mm/px, projector distance "
+          f"{params['projector_distance_mm']:.2f} mm")
+    if truth is not None:
+        print(f"virtual rig truth: L {truth['L_mm']:.3f} mm, D {truth['D_mm']:.3f} mm, f0 "
+              f"{truth['f0_per_mm']:.6f} /mm, phase sign {truth['phase_sign']}")
+    keys = ("L_mm", "D_mm", "f0_per_mm", "phase_sign", "source")
+    ref = {k: params[k] for k in keys}
+    if args.output:
+        Path(args.output).write_text(json.dumps(params, indent=2) + "\n", encoding="utf-8")
+        print(f"wrote {args.output}")
+    if args.session:
+        from fringescan.processing.session import Session
+
+        session = Session.open(args.session)
+        session.manifest["reference_plane"] = ref
+        session.save_manifest()
+        print(f"wrote reference_plane into {args.session}/manifest")
+    return 0
+
+
+def cmd_turntable(args: argparse.Namespace) -> int:
+    """Turntable axis (point, direction, their standard errors) from a board at several angles."""
+    import numpy as np
+
+    from fringescan.processing.calibration import (
+        board_poses_from_corners,
+        detect_board,
+        estimate_turntable_axis,
+    )
+    from fringescan.processing.session import load_calibration, save_calibration
+
+    board = _board(args)
+    if args.virtual:
+        from fringescan.devices.boards import board_rig
+        from fringescan.devices.virtual import RigConfig
+
+        angles = [float(a) for a in (args.angles or "-30,-15,0,15,30").split(",")]
+        config = RigConfig()
+        # The board faces the camera 50 mm in front of the rig's axis.
+        centre = np.array([(board.pattern_size[0] - 1) / 2, (board.pattern_size[1] - 1) / 2, 0])
+        t = np.array(config.turntable_axis_point_mm) - [0.0, 0.0, 50.0] - board.square_mm * centre
+        rig = board_rig(board, np.eye(3), t, config, rng=args.seed)
+        camera = rig.camera_model()
+        images, names = [], []
+        for a in angles:
+            rig.set_turntable(a)
+            images.append(rig.render(np.ones(config.projector_size[::-1])))
+            names.append(f"{a:g} deg")
+        truth = (np.array(config.turntable_axis_point_mm),
+                 np.array(config.turntable_axis_direction))
+    else:
+        if not args.calibration:
+            raise ValueError("give --calibration (a calibration.yml with the camera model) or "
+                             "use --virtual")
+        if not args.angles:
+            raise ValueError("give --angles: the turntable angle of each image, in degrees, "
+                             "comma-separated in the order of the images")
+        images, names = _read_images(args.images)
+        angles = [float(a) for a in args.angles.split(",")]
+        if len(angles) != len(images):
+            raise ValueError(f"{len(angles)} angles for {len(images)} images")
+        camera = load_calibration(args.calibration).camera
+        truth = None
+    corners = []
+    for img, name in zip(images, names, strict=True):
+        det = detect_board(img, board, name=name, **_detect_kwargs(args))
+        if not det.found:
+            raise ValueError(f"{name}: {det.reason}")
+        corners.append(det.corners)
+    rv, tv = board_poses_from_corners(corners, board, camera)
+    ax = estimate_turntable_axis(rv, tv, angles_deg=np.array(angles), board=board)
+    print(f"turntable axis: point ({', '.join(f'{v:.3f}' for v in ax.point)}) mm "
+          f"(std {ax.point_std_mm:.3f} mm across the axis), direction "
+          f"({', '.join(f'{v:.5f}' for v in ax.direction)}) (std {ax.direction_std_deg:.4f} deg)")
+    print(f"residual {ax.residual_mm:.3f} mm; measured angles relative to the first view: "
+          + ", ".join(f"{a:.3f}" for a in ax.angles_deg) + " deg")
+    if truth is not None:
+        p, d = truth
+        off = (ax.point - p) - np.dot(ax.point - p, d) * d
+        err = np.rad2deg(np.arccos(np.clip(float(ax.direction @ d), -1.0, 1.0)))
+        print(f"against the virtual rig's true axis: direction {err:.4f} deg, point "
+              f"{np.linalg.norm(off):.3f} mm")
+    if args.update:
+        cal = load_calibration(args.update)
+        cal.turntable_axis_point, cal.turntable_axis_direction = ax.point, ax.direction
+        save_calibration(args.update, cal)
+        print(f"wrote the axis into {args.update}")
+    return 0
+
+
 def cmd_acceptance(args: argparse.Namespace) -> int:
     """Calibrate the virtual rig from rendered boards, then run the VDI/VDE 2634-2 test."""
     from fringescan.devices.boards import acceptance_test
@@ -473,7 +632,56 @@ def add_commands(subparsers: argparse._SubParsersAction) -> None:
     v.add_argument("--output", help="write the calibration (OpenCV FileStorage YAML)")
     v.set_defaults(func=_guard(cmd_virtual))
 
+    r = sub.add_parser(
+        "reference-plane", help="Eq. 2.5 parameters (L, D, f0) from box patterns on a plane",
+        description="Thesis chapter 5: segment the squares of a projected box pattern on a "
+                    "flat plane, fit the camera-to-projector homography, check the spacing "
+                    "regularity and derive L, D (mm), f0 (fringes/mm) for Eq. 2.5. Needs the "
+                    "two focal lengths (px) and one physical scale (baseline or mm per pixel).")
+    src = r.add_mutually_exclusive_group()
+    src.add_argument("--virtual", action="store_true",
+                     help="capture the patterns from the virtual rig's plane")
+    src.add_argument("--images", metavar="DIR",
+                     help="folder with box.<ext> (checker of --square-px), anchor.<ext> (one "
+                          "lit square, see processing.refplane.anchor_pattern), optional "
+                          "white.<ext>")
+    r.add_argument("--square-px", type=int, default=16,
+                   help="projector square size, px (thesis: 8, 16 or 32; default 16)")
+    r.add_argument("--period-px", type=float, default=16.0,
+                   help="fringe period (projector px) for f0 (default 16: fft-single)")
+    r.add_argument("--baseline-mm", type=float,
+                   help="projector-camera distance, mm (virtual default: the rig's)")
+    r.add_argument("--mm-per-px", type=float,
+                   help="size of a camera pixel on the plane at the image centre, mm")
+    r.add_argument("--camera-f-px", type=float, help="camera focal length, px")
+    r.add_argument("--projector-f-px", type=float, help="projector focal length, px")
+    r.add_argument("--projector-size", default="1920x1080", help="projector WxH px")
+    r.add_argument("--model", choices=("homography", "homography+radial"), default="homography")
+    r.add_argument("--seed", type=int, default=0, help="noise seed (virtual)")
+    r.add_argument("--output", help="write all parameters as JSON")
+    r.add_argument("--session", help="write manifest['reference_plane'] of this session")
+    r.set_defaults(func=_guard(cmd_reference_plane))
+
     from fringescan.devices.boards import ACCEPTANCE_LIMITS_MM as lim
+
+    tt = sub.add_parser("turntable", help="turntable axis from a board at several angles",
+                        description="The turntable's rotation axis in the camera frame (a point "
+                                    "in mm and a unit direction) with their standard errors, "
+                                    "from images of a board standing on the turntable at "
+                                    "several angles (degrees); seeds the stitching of views.")
+    tt.add_argument("images", nargs="*", help="board images, one per angle, in angle order")
+    tt.add_argument("--angles", default=None,
+                    help="turntable angle of each image in degrees, comma-separated "
+                         "(default with --virtual: -30,-15,0,15,30)")
+    tt.add_argument("--calibration", default=None,
+                    help="calibration.yml whose camera model (intrinsics, distortion) is used")
+    tt.add_argument("--update", default=None, metavar="CALIBRATION",
+                    help="write the axis into this calibration.yml (e.g. a session's)")
+    tt.add_argument("--virtual", action="store_true",
+                    help="render the board on the virtual rig's turntable instead of images")
+    tt.add_argument("--seed", type=int, default=0, help="noise seed of the virtual rig")
+    _board_args(tt, board="9x7", square=30.0)
+    tt.set_defaults(func=_guard(cmd_turntable))
 
     a = sub.add_parser("acceptance", help="VDI/VDE 2634-2 style acceptance test (virtual rig)",
                        description="Calibrate the virtual rig from rendered boards (not from its "
