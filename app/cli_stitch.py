@@ -60,18 +60,25 @@ def _load_views(session: Any) -> tuple[list, list[float], list[int]]:
 def cmd_stitch(args: argparse.Namespace) -> int:
     """Register the views of a session and write model/registration.json."""
 
+    import numpy as np
+
     from fringescan.processing.registration import register_views, turntable_poses
     from fringescan.processing.session import Session, atomic_write_text
 
     session = Session.open(args.session)
     calib = session.calibration
-    if calib.turntable_axis_point is None or calib.turntable_axis_direction is None:
-        return _fail(f"the calibration of {args.session} has no turntable axis; calibrate it "
-                     "(or capture on the virtual rig) before stitching")
     views, angles, indices = _load_views(session)
     if len(views) < 2:
         return _fail(f"{args.session} has {len(views)} view(s); stitching needs at least two")
-    prior = turntable_poses(angles, calib.turntable_axis_point, calib.turntable_axis_direction)
+    if calib.turntable_axis_point is None or calib.turntable_axis_direction is None:
+        # Views placed by hand: no prior; every view's check fails and FPFH + RANSAC
+        # global registration against its predecessor seeds the same refinement.
+        print("no turntable axis in the calibration: registering the views globally "
+              "(FPFH + RANSAC), in the order they were captured")
+        prior = np.repeat(np.eye(4)[None], len(views), axis=0)
+    else:
+        prior = turntable_poses(angles, calib.turntable_axis_point,
+                                calib.turntable_axis_direction)
     bar = _progress(f"stitch {Path(args.session).name}", args.quiet)
     t0 = time.time()
     result = register_views(views, prior, voxel_mm=args.voxel_mm, min_fitness=args.min_fitness,
@@ -176,14 +183,22 @@ def cmd_export(args: argparse.Namespace) -> int:
     params = {"registration": reg.get("parameters"),
               "mesh": json.loads(mesh_info.read_text()).get("parameters")
               if mesh_info.is_file() else None,
-              "export": {"format": args.format, "step_triangles": args.step_triangles}}
+              "export": {"format": args.format, "step_triangles": args.step_triangles,
+                         "texture_size_px": args.texture_size}}
     hashes = {}
     for v in session.views:
         for i in range(len(v.get("frames", []))):
             p = session.frame_path(v["index"], i)
             if p.is_file():
                 hashes[str(p.relative_to(session.root))] = file_sha256(p)
-    files = export_mesh(out, mesh, args.format, provenance={
+    texture = args.texture_size > 0
+    if texture and args.format not in ("obj", "glb"):
+        return _fail(f"--texture-size applies to OBJ and GLB only, not {args.format}")
+    if texture and mesh.vertex_colors is None:
+        return _fail(f"{src} has no vertex colours to bake into a texture; rerun "
+                     "`fringescan mesh` on views with colour, or drop --texture-size")
+    files = export_mesh(out, mesh, args.format, texture=texture,
+                        texture_size_px=args.texture_size or 2048, provenance={
         "parameters": params, "calibration": session.calibration.to_dict(),
         "frame_hashes": hashes, "extra": {"poses": reg.get("poses"),
                                           "views": reg.get("views")}})
@@ -255,4 +270,7 @@ def add_commands(subparsers: Any) -> None:
                    help="output file (default: SESSION/model/mesh.FORMAT)")
     e.add_argument("--step-triangles", type=int, default=5000,
                    help="STEP: decimate to this many triangles first (default 5000)")
+    e.add_argument("--texture-size", type=int, default=0, metavar="PX",
+                   help="OBJ/GLB: bake the vertex colours into a PX x PX texture atlas "
+                        "(UVs + PNG) instead of vertex colours (default 0: vertex colours)")
     e.set_defaults(func=_guarded(cmd_export))

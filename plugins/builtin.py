@@ -822,9 +822,8 @@ NODES: list[type[Node]] = [
 
 # --------------------------------------------------------------------------- shipped graphs
 def _registry() -> Any:
-    from fringescan.plugins.registry import Registry
-
     from fringescan.plugins.calibration_nodes import NODES as CALIBRATION_NODES
+    from fringescan.plugins.registry import Registry
 
     reg = Registry()
     for cls in NODES:

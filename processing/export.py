@@ -19,11 +19,12 @@ from typing import Any
 
 import numpy as np
 
-from fringescan.processing.meshing import Mesh, mesh_properties
+from fringescan.processing.meshing import Mesh, TexturedMesh, mesh_properties, texture_atlas
 from fringescan.processing.session import _software_version, atomic_write_bytes
 
 __all__ = ["FORMATS", "export_mesh", "file_sha256", "stl_bytes", "ply_bytes", "glb_bytes",
-           "obj_text", "write_provenance", "write_step", "read_step_properties"]
+           "obj_text", "png_bytes", "textured_glb_bytes", "textured_obj_text",
+           "write_provenance", "write_step", "read_step_properties"]
 
 FORMATS = ("stl", "ply", "obj", "glb", "step")
 
@@ -141,43 +142,144 @@ def glb_bytes(mesh: Mesh) -> bytes:
     >>> glb_bytes(Mesh(v, np.array([[0, 1, 2]])))[:4]
     b'glTF'
     """
-    pos = (mesh.vertices * 1e-3).astype("<f4")
-    idx = mesh.triangles.astype("<u4").ravel()
+    colors = None
+    if mesh.vertex_colors is not None:
+        colors = np.clip(np.nan_to_num(mesh.vertex_colors, nan=0.5), 0, 1)
+    return _glb(mesh.vertices, mesh.triangles, mesh.vertex_normals, colors)
+
+
+def _glb(vertices: np.ndarray, triangles: np.ndarray, normals: np.ndarray | None,
+         colors: np.ndarray | None, uvs: np.ndarray | None = None,
+         png: bytes | None = None) -> bytes:
+    pos = (vertices * 1e-3).astype("<f4")
+    idx = triangles.astype("<u4").ravel()
     blobs, views, accessors = [], [], []
     offset = 0
 
-    def add(arr: np.ndarray, target: int, acc: dict) -> int:
+    def view(b: bytes, target: int | None) -> int:
         nonlocal offset
-        b = arr.tobytes()
         pad = (-len(b)) % 4
-        views.append({"buffer": 0, "byteOffset": offset, "byteLength": len(b), "target": target})
+        v = {"buffer": 0, "byteOffset": offset, "byteLength": len(b)}
+        if target is not None:
+            v["target"] = target
+        views.append(v)
         blobs.append(b + b"\0" * pad)
         offset += len(b) + pad
-        acc["bufferView"] = len(views) - 1
+        return len(views) - 1
+
+    def add(arr: np.ndarray, target: int, acc: dict) -> int:
+        acc["bufferView"] = view(arr.tobytes(), target)
         accessors.append(acc)
         return len(accessors) - 1
 
     attrs = {"POSITION": add(pos, 34962, {"componentType": 5126, "count": len(pos),
                                           "type": "VEC3", "min": pos.min(0).tolist(),
                                           "max": pos.max(0).tolist()})}
-    if mesh.vertex_normals is not None:
-        attrs["NORMAL"] = add(mesh.vertex_normals.astype("<f4"), 34962,
+    if normals is not None:
+        attrs["NORMAL"] = add(normals.astype("<f4"), 34962,
                               {"componentType": 5126, "count": len(pos), "type": "VEC3"})
-    if mesh.vertex_colors is not None:
-        c = np.clip(np.nan_to_num(mesh.vertex_colors, nan=0.5), 0, 1).astype("<f4")
-        attrs["COLOR_0"] = add(c, 34962, {"componentType": 5126, "count": len(pos),
-                                          "type": "VEC3"})
+    if colors is not None:
+        attrs["COLOR_0"] = add(colors.astype("<f4"), 34962,
+                               {"componentType": 5126, "count": len(pos), "type": "VEC3"})
+    if uvs is not None:
+        # glTF's texture origin is the image's top-left corner: v flips.
+        st = np.column_stack([uvs[:, 0], 1.0 - uvs[:, 1]]).astype("<f4")
+        attrs["TEXCOORD_0"] = add(st, 34962, {"componentType": 5126, "count": len(pos),
+                                              "type": "VEC2"})
     ind = add(idx, 34963, {"componentType": 5125, "count": int(idx.size), "type": "SCALAR"})
+    prim = {"attributes": attrs, "indices": ind, "mode": 4}
     gltf = {"asset": {"version": "2.0", "generator": f"fringescan {_software_version()}"},
             "scene": 0, "scenes": [{"nodes": [0]}], "nodes": [{"mesh": 0}],
-            "meshes": [{"primitives": [{"attributes": attrs, "indices": ind, "mode": 4}]}],
-            "buffers": [{"byteLength": offset}], "bufferViews": views, "accessors": accessors}
+            "meshes": [{"primitives": [prim]}]}
+    if png is not None:
+        img_view = view(png, None)
+        prim["material"] = 0
+        gltf["materials"] = [{"name": "fringescan", "pbrMetallicRoughness": {
+            "baseColorTexture": {"index": 0, "texCoord": 0},
+            "metallicFactor": 0.0, "roughnessFactor": 1.0}}]
+        # LINEAR filters, CLAMP_TO_EDGE wrapping
+        gltf["samplers"] = [{"magFilter": 9729, "minFilter": 9729, "wrapS": 33071,
+                             "wrapT": 33071}]
+        gltf["textures"] = [{"sampler": 0, "source": 0}]
+        gltf["images"] = [{"bufferView": img_view, "mimeType": "image/png"}]
+    gltf.update({"buffers": [{"byteLength": offset}], "bufferViews": views,
+                 "accessors": accessors})
     js = json.dumps(gltf, separators=(",", ":")).encode()
     js += b" " * ((-len(js)) % 4)
     bin_ = b"".join(blobs)
     total = 12 + 8 + len(js) + 8 + len(bin_)
     return (struct.pack("<4sII", b"glTF", 2, total) + struct.pack("<I4s", len(js), b"JSON") + js
             + struct.pack("<I4s", len(bin_), b"BIN\0") + bin_)
+
+
+def png_bytes(image: np.ndarray) -> bytes:
+    """PNG encoding of an (H, W, 3) uint8 RGB image (lossless).
+
+    Raises
+    ------
+    ValueError
+        If the image is not (H, W, 3) uint8.
+
+    Examples
+    --------
+    >>> png_bytes(np.zeros((4, 4, 3), np.uint8))[:4]
+    b'\\x89PNG'
+    """
+    import cv2
+
+    image = np.asarray(image)
+    if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
+        raise ValueError(f"texture must be (H, W, 3) uint8 RGB, got {image.shape} {image.dtype}")
+    ok, buf = cv2.imencode(".png", np.ascontiguousarray(image[..., ::-1]))
+    if not ok:
+        raise ValueError("OpenCV could not encode the texture as PNG")
+    return buf.tobytes()
+
+
+def textured_glb_bytes(tmesh: TexturedMesh) -> bytes:
+    """glTF 2.0 binary of a textured mesh: TEXCOORD_0 and the PNG as baseColorTexture.
+
+    Positions in metres (scaled by 1e-3) as in :func:`glb_bytes`; the image is
+    embedded in the binary chunk, sampled LINEAR with CLAMP_TO_EDGE; the
+    material is non-metallic and fully rough (the colour is the albedo).
+
+    Examples
+    --------
+    >>> import open3d as o3d
+    >>> from fringescan.processing.meshing import texture_atlas
+    >>> s = Mesh.from_open3d(o3d.geometry.TriangleMesh.create_sphere(10.0, 8))
+    >>> s.vertex_colors = np.full(s.vertices.shape, 0.5)
+    >>> textured_glb_bytes(texture_atlas(s, size_px=32))[:4]
+    b'glTF'
+    """
+    return _glb(tmesh.vertices, tmesh.triangles, tmesh.vertex_normals, None, tmesh.uvs,
+                png_bytes(tmesh.image))
+
+
+def textured_obj_text(tmesh: TexturedMesh, mtl_name: str, material: str = "fringescan") -> str:
+    """Wavefront OBJ text with ``v``, ``vt``, ``vn`` and ``f v/vt/vn`` faces.
+
+    One ``vt`` and one ``vn`` per vertex (the vertices are already split along
+    the UV seams), so every face corner uses the same index three times.
+
+    Examples
+    --------
+    >>> import open3d as o3d
+    >>> from fringescan.processing.meshing import texture_atlas
+    >>> s = Mesh.from_open3d(o3d.geometry.TriangleMesh.create_sphere(10.0, 8))
+    >>> s.vertex_colors = np.full(s.vertices.shape, 0.5)
+    >>> t = textured_obj_text(texture_atlas(s, size_px=32), "m.mtl")
+    >>> t.splitlines()[-1].count("/")
+    6
+    """
+    lines = [f"# fringescan {_software_version()}, units mm", f"mtllib {mtl_name}",
+             f"o {material}"]
+    lines += [f"v {a:.6f} {b:.6f} {d:.6f}" for a, b, d in tmesh.vertices]
+    lines += [f"vt {a:.7f} {b:.7f}" for a, b in tmesh.uvs]
+    lines += [f"vn {a:.6f} {b:.6f} {d:.6f}" for a, b, d in tmesh.vertex_normals]
+    lines.append(f"usemtl {material}")
+    lines += [f"f {a}/{a}/{a} {b}/{b}/{b} {c}/{c}/{c}" for a, b, c in tmesh.triangles + 1]
+    return "\n".join(lines) + "\n"
 
 
 def file_sha256(path: str | os.PathLike) -> str:
@@ -191,7 +293,7 @@ def file_sha256(path: str | os.PathLike) -> str:
 
 def write_provenance(path: str | os.PathLike, *, graph: Any = None, parameters: Any = None,
                      calibration: Any = None, frame_hashes: Any = None,
-                     extra: Any = None) -> Path:
+                     extra: Any = None, companions: Any = None) -> Path:
     """Write the provenance sidecar ``<path>.json`` of an exported file (atomically).
 
     Parameters
@@ -201,6 +303,9 @@ def write_provenance(path: str | os.PathLike, *, graph: Any = None, parameters: 
     graph, parameters, calibration, frame_hashes, extra : JSON-serialisable, optional
         The processing graph, the parameters of every step, the calibration
         (e.g. ``Calibration.to_dict()``) and ``{frame: sha256}`` of the raw frames.
+    companions : sequence of path, optional
+        Files written with it (OBJ's MTL and texture PNG), recorded as
+        ``{"companion_files": {name: sha256}}``.
 
     Returns
     -------
@@ -213,6 +318,8 @@ def write_provenance(path: str | os.PathLike, *, graph: Any = None, parameters: 
            "file": path.name, "sha256": file_sha256(path), "graph": graph,
            "parameters": parameters, "calibration": calibration,
            "raw_frames_sha256": frame_hashes, "extra": extra}
+    if companions:
+        doc["companion_files"] = {Path(c).name: file_sha256(c) for c in companions}
     side = path.with_name(path.name + ".json")
     atomic_write_bytes(side, json.dumps(doc, indent=1, default=_json_default).encode())
     return side
@@ -368,7 +475,8 @@ def read_step_properties(path: str | os.PathLike) -> dict:
 
 
 def export_mesh(path: str | os.PathLike, mesh: Mesh, fmt: str | None = None, *,
-                provenance: dict | None = None) -> list[Path]:
+                provenance: dict | None = None, texture: bool = False,
+                texture_size_px: int = 2048) -> list[Path]:
     """Write ``mesh`` as STL, PLY, OBJ (+MTL), GLB or STEP, plus its provenance sidecar.
 
     Parameters
@@ -382,6 +490,14 @@ def export_mesh(path: str | os.PathLike, mesh: Mesh, fmt: str | None = None, *,
     provenance : dict, optional
         Keyword arguments of :func:`write_provenance` (``graph``,
         ``parameters``, ``calibration``, ``frame_hashes``, ``extra``).
+    texture : bool
+        OBJ and GLB only: bake the vertex colours into a texture atlas
+        (:func:`fringescan.processing.meshing.texture_atlas`) and write UVs
+        plus the image instead of vertex colours: OBJ gets ``<stem>.png``
+        beside it, referenced by ``map_Kd`` in the MTL; GLB embeds the PNG as
+        ``baseColorTexture``. Default False: vertex colours as before.
+    texture_size_px : int
+        Side of the square texture, pixels.
 
     Returns
     -------
@@ -391,7 +507,8 @@ def export_mesh(path: str | os.PathLike, mesh: Mesh, fmt: str | None = None, *,
     Raises
     ------
     ValueError
-        On an unknown format or an empty mesh.
+        On an unknown format or an empty mesh; with ``texture=True``, for a
+        format other than OBJ/GLB or a mesh without vertex colours.
     OSError
         If the folder is missing or not writable (nothing is left behind).
 
@@ -411,9 +528,23 @@ def export_mesh(path: str | os.PathLike, mesh: Mesh, fmt: str | None = None, *,
         raise ValueError(f"unknown export format '{fmt}': use one of {', '.join(FORMATS)}")
     if len(mesh.triangles) == 0:
         raise ValueError("the mesh has no triangles; nothing to export")
+    if texture and fmt not in ("obj", "glb"):
+        raise ValueError(f"a texture can be exported only to OBJ or GLB, not '{fmt}'; "
+                         "use texture=False (PLY keeps the vertex colours)")
     _check_target(path)
     written = [path]
-    if fmt == "stl":
+    if texture:
+        tmesh = texture_atlas(mesh, size_px=texture_size_px)
+        if fmt == "glb":
+            atomic_write_bytes(path, textured_glb_bytes(tmesh))
+        else:
+            mtl, png = path.with_suffix(".mtl"), path.with_suffix(".png")
+            atomic_write_bytes(png, png_bytes(tmesh.image))
+            atomic_write_bytes(mtl, ("newmtl fringescan\nKa 1 1 1\nKd 1 1 1\nKs 0 0 0\nd 1\n"
+                                     f"illum 1\nmap_Kd {png.name}\n").encode())
+            atomic_write_bytes(path, textured_obj_text(tmesh, mtl.name).encode())
+            written += [mtl, png]
+    elif fmt == "stl":
         atomic_write_bytes(path, stl_bytes(mesh))
     elif fmt == "ply":
         atomic_write_bytes(path, ply_bytes(mesh))
@@ -426,5 +557,13 @@ def export_mesh(path: str | os.PathLike, mesh: Mesh, fmt: str | None = None, *,
         written.append(mtl)
     else:
         write_step(path, mesh)
-    written.append(write_provenance(path, **(provenance or {})))
+    prov = dict(provenance or {})
+    prov.setdefault("companions", written[1:])
+    if texture:
+        extra = prov.get("extra")
+        extra = dict(extra) if isinstance(extra, dict) else {"extra": extra} if extra else {}
+        prov["extra"] = {**extra,
+                         "texture": {"size_px": int(texture_size_px), "gutter_px": 2,
+                                     "method": "UVAtlas + barycentric bake"}}
+    written.append(write_provenance(path, **prov))
     return written

@@ -22,6 +22,8 @@ __all__ = [
     "mesh_properties",
     "poisson_mesh",
     "smooth_mesh",
+    "TexturedMesh",
+    "texture_atlas",
 ]
 
 
@@ -608,3 +610,217 @@ def blend_vertex_colors(vertices: np.ndarray, clouds: Any, poses: np.ndarray, *,
     ok = wsum > 0
     out[ok] = acc[ok] / wsum[ok, None]
     return out
+
+
+@dataclass
+class TexturedMesh:
+    """A triangle mesh with a UV parametrisation and a colour texture.
+
+    Attributes
+    ----------
+    vertices : (V', 3) float64
+        Coordinates, mm; a vertex on a UV seam appears once per chart.
+    triangles : (F, 3) int64
+        Indices into ``vertices`` (same triangles and winding as the source mesh).
+    uvs : (V', 2) float64 in [0, 1]
+        Texture coordinates, OBJ/OpenGL convention: ``u`` to the right, ``v``
+        up, ``(0, 0)`` the bottom-left corner of the image (glTF flips ``v``).
+    image : (H, W, 3) uint8
+        RGB texture.
+    vertex_normals : (V', 3) float64
+        Unit normals (those of the source vertex, identical across a seam).
+    source_index : (V',) int64
+        Vertex of the source :class:`Mesh` each vertex was copied from.
+    method : {"uvatlas", "per_triangle"}
+        The parametrisation used (see :func:`texture_atlas`).
+    """
+
+    vertices: np.ndarray
+    triangles: np.ndarray
+    uvs: np.ndarray
+    image: np.ndarray
+    vertex_normals: np.ndarray
+    source_index: np.ndarray
+    method: str = "uvatlas"
+
+
+def _per_triangle_uvs(n_tri: int, size: int, gutter: int) -> np.ndarray:
+    """(3 n_tri, 2) corner UVs: two right triangles per square cell, apart by 2 gutters."""
+    n = int(np.ceil(np.sqrt((n_tri + 1) // 2)))
+    cell = size / n
+    g = gutter + 0.5  # texel centres of a chart stay >= gutter px from the cell edge
+    d = np.sqrt(2.0) * gutter  # the hypotenuses x + y = cell -/+ d lie 2 gutters apart
+    leg = cell - 2 * g - d
+    if leg < 2.0:
+        need = int(np.ceil(n * (2 * g + d + 2.0)))
+        raise ValueError(f"a {size} px texture is too small for {n_tri} separately charted "
+                         f"triangles (legs of {leg:.1f} px); use at least {need} px or "
+                         "decimate the mesh")
+    k = np.arange(n_tri)
+    cellk, half = k // 2, k % 2
+    ox, oy = (cellk % n) * cell, (cellk // n) * cell
+    lo = np.array([[g, g], [g + leg, g], [g, g + leg]])  # lower-left half
+    hi = cell - lo  # upper-right half, point-mirrored
+    corners = np.where(half[:, None, None] == 0, lo[None], hi[None])
+    px = corners + np.stack([ox, oy], axis=1)[:, None, :]
+    return (px / size).reshape(-1, 2)
+
+
+def _vertex_normals(mesh: Mesh) -> np.ndarray:
+    v, f = mesh.vertices, mesh.triangles
+    fn = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])  # area-weighted
+    n = np.zeros_like(v)
+    np.add.at(n, f.ravel(), np.repeat(fn, 3, axis=0))
+    ln = np.linalg.norm(n, axis=1, keepdims=True)
+    return np.divide(n, ln, out=np.zeros_like(n), where=ln > 0)
+
+
+def texture_atlas(mesh: Mesh, *, size_px: int = 2048, gutter_px: int = 2,
+                  method: str = "auto") -> TexturedMesh:
+    """UV-unwrap a vertex-coloured mesh and bake its colours into a texture image.
+
+    Parameters
+    ----------
+    mesh : Mesh
+        With ``vertex_colors`` (V, 3) in [0, 1] (NaN rows, unseen vertices,
+        become grey 0.5 as in the other writers).
+    size_px : int
+        Side of the square texture, pixels (16 to 16384).
+    gutter_px : int
+        Minimum gap between charts, pixels (>= 1); bilinear and mip-mapped
+        sampling near a chart edge then reads the chart's own colour.
+    method : {"auto", "uvatlas", "per_triangle"}
+        ``"uvatlas"``: charts from UVAtlas (needs an edge- and vertex-manifold
+        mesh); ``"per_triangle"``: every triangle its own chart, two per
+        square cell (works on any mesh, but texels are spent on gutters and
+        colour is continuous only through the gutter fill); ``"auto"``
+        (default): UVAtlas where the mesh is manifold, else per triangle.
+
+    Returns
+    -------
+    TexturedMesh
+        Vertices split along the UV seams, per-vertex UVs in [0, 1] and the
+        (size_px, size_px, 3) uint8 image.
+
+    Raises
+    ------
+    ValueError
+        If the mesh has no vertex colours or no triangles, on bad sizes, if
+        ``method="uvatlas"`` and the mesh is not manifold, or if the texture
+        is too small for the per-triangle charts.
+
+    Notes
+    -----
+    Charts and UVs: UVAtlas (isochart partitioning and stretch-minimising
+    parametrisation) through ``open3d.t.geometry.TriangleMesh.compute_uvatlas``;
+    its optimisation is not bit-reproducible between runs (UVs differ by
+    ~1e-3). The per-triangle fallback maps each triangle affinely onto half a
+    cell; as the colour is linear on each triangle, the map's distortion does
+    not change the baked colours.
+    Baking: each triangle is rasterised into texel space
+    (``cv2.fillConvexPoly``, 1/256 px sub-pixel precision) into a map of
+    triangle ids; every covered texel centre ``p`` gets the barycentric
+    interpolation ``c(p) = sum_i lambda_i(p) c_i`` of the corner colours
+    (``lambda`` clipped to [0, 1] and renormalised for texels whose centre
+    lies just outside the triangle), i.e. the same piecewise-linear colour
+    field that vertex-colour rendering (Gouraud) shows. Every empty texel
+    (gutter and background) then takes the colour of the nearest covered
+    texel (Euclidean distance transform), so no sampling reads black. Texel
+    ``(col, row)`` has its centre at ``u = (col + 0.5) / W``,
+    ``v = 1 - (row + 0.5) / H``.
+
+    References
+    ----------
+    .. [1] K. Zhou, J. Snyder, B. Guo, H.-Y. Shum, "Iso-charts: stretch-driven
+       mesh parameterization using spectral analysis", SGP 2004.
+    .. [2] Microsoft UVAtlas, https://github.com/microsoft/UVAtlas
+
+    Examples
+    --------
+    >>> import open3d as o3d
+    >>> s = Mesh.from_open3d(o3d.geometry.TriangleMesh.create_sphere(10.0, 10))
+    >>> s.vertex_colors = np.full(s.vertices.shape, 0.25)
+    >>> t = texture_atlas(s, size_px=64)
+    >>> t.image.shape, int(t.image[32, 32, 0]), bool(0 <= t.uvs.min() <= t.uvs.max() <= 1)
+    ((64, 64, 3), 64, True)
+    """
+    import cv2
+    import open3d as o3d
+    from scipy.ndimage import distance_transform_edt
+
+    if mesh.vertex_colors is None:
+        raise ValueError("texture_atlas needs a mesh with vertex colours (vertex_colors is "
+                         "None); blend the views' colours first (blend_vertex_colors) or "
+                         "export without a texture")
+    if len(mesh.triangles) == 0:
+        raise ValueError("the mesh has no triangles; nothing to texture")
+    if not 16 <= int(size_px) <= 16384:
+        raise ValueError(f"texture size must be 16 to 16384 px, got {size_px}")
+    if int(gutter_px) < 1:
+        raise ValueError(f"gutter must be at least 1 px, got {gutter_px}")
+    if method not in ("auto", "uvatlas", "per_triangle"):
+        raise ValueError(f"unknown texture method '{method}': use auto, uvatlas or per_triangle")
+    size = int(size_px)
+    colors = np.clip(np.nan_to_num(mesh.vertex_colors, nan=0.5), 0.0, 1.0)
+    normals = mesh.vertex_normals if mesh.vertex_normals is not None else _vertex_normals(mesh)
+
+    if method != "per_triangle":
+        legacy = mesh.to_open3d()
+        manifold = legacy.is_edge_manifold(allow_boundary_edges=True) and \
+            legacy.is_vertex_manifold()
+        if not manifold and method == "uvatlas":
+            raise ValueError("UVAtlas needs a manifold mesh (no edge shared by more than two "
+                             "triangles, no vertex joining separate fans); clean the mesh or "
+                             "use method='per_triangle'")
+        method = "uvatlas" if manifold else "per_triangle"
+    # UVs per corner, then split vertices whose corners disagree in UV.
+    if method == "uvatlas":
+        tm = o3d.t.geometry.TriangleMesh(
+            o3d.core.Tensor(mesh.vertices.astype(np.float32)),
+            o3d.core.Tensor(mesh.triangles.astype(np.int64)))
+        with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Warning):
+            tm.compute_uvatlas(size=size, gutter=float(gutter_px))
+        corner_uv = tm.triangle.texture_uvs.numpy().astype(np.float64).reshape(-1, 2)
+        corner_uv = np.clip(corner_uv, 0.0, 1.0)
+        # open3d's v is taken as the image row direction (the baking below is ours, so this
+        # is self-consistent); store the OBJ convention, v up.
+        corner_uv[:, 1] = 1.0 - corner_uv[:, 1]
+    else:
+        corner_uv = _per_triangle_uvs(len(mesh.triangles), size, int(gutter_px))
+        corner_uv[:, 1] = 1.0 - corner_uv[:, 1]
+    corner_v = mesh.triangles.ravel()
+    key = np.column_stack([corner_v, np.round(corner_uv * size * 256.0).astype(np.int64)])
+    _, first, inverse = np.unique(key, axis=0, return_index=True, return_inverse=True)
+    inverse = inverse.ravel()
+    src = corner_v[first]
+    uvs = corner_uv[first]
+    tris = inverse.reshape(-1, 3)
+
+    # Rasterise triangle ids into texel space.
+    px = np.column_stack([uvs[:, 0] * size - 0.5, (1.0 - uvs[:, 1]) * size - 0.5])  # centres
+    ids = np.full((size, size), -1, np.int32)
+    fixed = np.round(px * 256.0).astype(np.int32)
+    for k, t in enumerate(tris):
+        cv2.fillConvexPoly(ids, fixed[t], int(k), lineType=cv2.LINE_8, shift=8)
+    rows, cols = np.nonzero(ids >= 0)
+    k = ids[rows, cols]
+    a, b, c = px[tris[k, 0]], px[tris[k, 1]], px[tris[k, 2]]
+    p = np.column_stack([cols, rows]).astype(np.float64)
+    e1, e2, ep = b - a, c - a, p - a
+    det = e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]
+    ok = np.abs(det) > 1e-12
+    det = np.where(ok, det, 1.0)
+    l1 = np.where(ok, (ep[:, 0] * e2[:, 1] - ep[:, 1] * e2[:, 0]) / det, 1 / 3)
+    l2 = np.where(ok, (e1[:, 0] * ep[:, 1] - e1[:, 1] * ep[:, 0]) / det, 1 / 3)
+    lam = np.clip(np.column_stack([1.0 - l1 - l2, l1, l2]), 0.0, 1.0)
+    lam /= lam.sum(axis=1, keepdims=True)
+    cc = colors[src[tris[k]]]  # (n, 3 corners, 3 channels)
+    img = np.zeros((size, size, 3), np.float64)
+    img[rows, cols] = np.einsum("nk,nkc->nc", lam, cc)
+    # Fill the gutter and background from the nearest covered texel.
+    _, (ri, ci) = distance_transform_edt(ids < 0, return_indices=True)
+    img = img[ri, ci]
+    image = np.round(img * 255.0).astype(np.uint8)
+    return TexturedMesh(vertices=mesh.vertices[src].copy(), triangles=tris.astype(np.int64),
+                        uvs=uvs, image=image, vertex_normals=np.asarray(normals)[src].copy(),
+                        source_index=src.astype(np.int64), method=method)

@@ -151,12 +151,14 @@ def test_cli_help_gives_units(capsys):
 
 @pytest.mark.slow
 def test_cli_scan_process_stitch_mesh_export(tmp_path, capsys):
-    """4 views x 90 degrees on the virtual rig, through to STL and STEP; missing results and a
-    missing output folder fail with exit status 2 and leave nothing behind."""
+    """4 views x 90 degrees on the virtual rig, through to STL, STEP and a textured GLB; missing
+    results and a missing output folder fail with exit status 2 and leave nothing behind."""
     from fringescan.app.cli import main
+    from fringescan.processing.session import Session
 
     s = tmp_path / "s"
-    assert main(["scan", str(s), "--views", "4", "--step-deg", "90", "--quiet"]) == 0
+    assert main(["scan", str(s), "--views", "4", "--step-deg", "90", "--protocol", "demo",
+                 "--quiet"]) == 0
     assert _cli(["stitch", str(s), "--quiet"]) == 2  # not processed yet
     assert "fringescan process" in capsys.readouterr().err
     assert main(["process", str(s), "--quiet"]) == 0
@@ -167,7 +169,13 @@ def test_cli_scan_process_stitch_mesh_export(tmp_path, capsys):
     for fmt in ("stl", "step"):
         assert _cli(["export", str(s), "--format", fmt]) == 0
     side = json.loads((s / "model" / "mesh.step.json").read_text())
-    assert len(side["raw_frames_sha256"]) == 4 * 14  # demo protocol: 14 frames per view
+    n_frames = sum(len(v.get("frames", [])) for v in Session.open(s).views)
+    assert n_frames == 4 * 14 and len(side["raw_frames_sha256"]) == n_frames  # every raw frame
+    assert _cli(["export", str(s), "--format", "glb", "--texture-size", "256"]) == 0
+    glb_side = json.loads((s / "model" / "mesh.glb.json").read_text())
+    assert glb_side["extra"]["texture"]["size_px"] == 256
+    assert glb_side["raw_frames_sha256"] == side["raw_frames_sha256"]
+    assert _cli(["export", str(s), "--format", "stl", "--texture-size", "256"]) == 2
     back = read_step_properties(s / "model" / "mesh.step")
     assert back["solids"] == 1
     assert _cli(["export", str(s), "--format", "stl", "--output",
