@@ -235,3 +235,37 @@ def test_nodes_register_mesh_and_export(tmp_path):
                                                 "path": str(tmp_path / "m.stl")}, None)
     assert len(trimesh.load(out["path"]).faces) == len(mesh.triangles)
     assert (tmp_path / "m.stl.json").is_file()
+
+
+@pytest.mark.slow
+def test_virtual_rig_mesh_covers_the_visible_surface(virtual_scan):
+    """Every surface point some view saw lies on the fused mesh (issue 4: "covering the
+    object's visible surface").
+
+    The union of the rig's ground-truth points over the views, brought to the object frame
+    of view 0 by the true poses, sampled every 4th pixel; the distance of each to the
+    mesh must be below 1 mm (the Poisson cell is 0.73 mm, see above) for 99 % of them
+    (silhouette pixels at grazing angles, dropped by the discontinuity filter before
+    fusion, may leave thin unmeasured rims).
+    """
+    import open3d as o3d
+
+    cfg, views, result, truth = virtual_scan
+    pts, nrm, col = fuse_views(views, result.poses, [d["merged"] for d in result.diagnostics])
+    mesh, _ = poisson_mesh(pts, nrm, col, depth=8, density_quantile=0.02, voxel_mm=0.5)
+    rig = VirtualRig("bunny", cfg)
+    seen = []
+    for a, Tt in zip(ANGLES, truth, strict=True):
+        rig.set_turntable(a)
+        gt = rig.ground_truth()
+        p = gt.points[::4, ::4][gt.mask[::4, ::4]]
+        seen.append(transform_points(Tt, p))
+    seen = np.concatenate(seen)
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(mesh.vertices.astype(np.float32)),
+                        o3d.core.Tensor(mesh.triangles.astype(np.uint32)))
+    d = scene.compute_distance(o3d.core.Tensor(seen.astype(np.float32))).numpy()
+    covered = float(np.mean(d < 1.0))
+    print(f"\nvirtual mesh coverage: {covered:.4f} of {len(seen)} seen surface points within "
+          f"1 mm (median distance {np.median(d):.3f} mm)")
+    assert covered >= 0.99
