@@ -196,14 +196,9 @@ def cmd_process(args: argparse.Namespace) -> int:
             and "reference" not in session.manifest:
         return _fail(f"graph {gpath.name} needs a reference-plane view; capture one with "
                      "`fringescan scan ... --reference-plane`")
-    ref = session.manifest.get("reference_plane")
-    if ref:
-        for n in graph.node_ids:
-            if graph.node_type(n) == "geometry.height_from_phase":
-                for param, key in (("L", "L_mm"), ("D", "D_mm"), ("f0", "f0_per_mm"),
-                                   ("phase_sign", "phase_sign")):
-                    if key in ref:
-                        graph.set_param(n, param, ref[key])
+    from fringescan.plugins.builtin import apply_reference_plane
+
+    apply_reference_plane(graph, session.manifest)
     status = _apply_sets(graph, args.set)
     if status:
         return status

@@ -344,14 +344,9 @@ def process_views(session_path: str | os.PathLike, views: list[int] | None = Non
     sources = [n for n in graph.node_ids if graph.node_type(n) == "source.session_view"]
     if not sources:
         raise ValueError("the graph has no 'source.session_view' node to read the session")
-    ref = session.manifest.get("reference_plane")
-    if ref:
-        for n in graph.node_ids:
-            if graph.node_type(n) == "geometry.height_from_phase":
-                for param, key in (("L", "L_mm"), ("D", "D_mm"), ("f0", "f0_per_mm"),
-                                   ("phase_sign", "phase_sign")):
-                    if key in ref:
-                        graph.set_param(n, param, ref[key])
+    from fringescan.plugins.builtin import apply_reference_plane
+
+    apply_reference_plane(graph, session.manifest)
     out: dict[int, dict] = {}
     for k, v in enumerate(views):
         for n in sources:

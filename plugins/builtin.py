@@ -44,6 +44,7 @@ __all__ = [
     "TriangulateNode",
     "VirtualCaptureNode",
     "WritePlyNode",
+    "apply_reference_plane",
     "builtin_graphs",
     "open_session",
     "write_builtin_graphs",
@@ -821,6 +822,24 @@ NODES: list[type[Node]] = [
 
 
 # --------------------------------------------------------------------------- shipped graphs
+def apply_reference_plane(graph: Graph, manifest: dict) -> None:
+    """Set Eq. 2.5's L, D, f0 and phase sign from a session's ``reference_plane`` entry.
+
+    ``fringescan scan --reference-plane`` (virtual rig) and ``fringescan calibrate
+    reference-plane`` write that entry; every ``geometry.height_from_phase`` node of
+    ``graph`` takes it. A manifest without it leaves the graph unchanged.
+    """
+    ref = manifest.get("reference_plane")
+    if not ref:
+        return
+    for n in graph.node_ids:
+        if graph.node_type(n) == "geometry.height_from_phase":
+            for param, key in (("L", "L_mm"), ("D", "D_mm"), ("f0", "f0_per_mm"),
+                               ("phase_sign", "phase_sign")):
+                if key in ref:
+                    graph.set_param(n, param, ref[key])
+
+
 def _registry() -> Any:
     from fringescan.plugins.calibration_nodes import NODES as CALIBRATION_NODES
     from fringescan.plugins.registry import Registry
