@@ -1335,19 +1335,12 @@ def read_opencv_procam_xml(path: str | os.PathLike, projector_size: tuple[int, i
     >>> read_opencv_procam_xml("/nonexistent.xml", (1024, 768))
     Traceback (most recent call last):
     ...
-    ValueError: calibration file is missing: /nonexistent.xml
+    fringescan.processing.session.SessionError: calibration file is missing: /nonexistent.xml
     """
-    import cv2
+    from fringescan.processing.session import open_filestorage
 
     p = Path(path)
-    if not p.is_file():
-        raise ValueError(f"calibration file is missing: {p}")
-    try:
-        fs = cv2.FileStorage(str(p), cv2.FILE_STORAGE_READ)
-    except (cv2.error, SystemError) as exc:
-        raise ValueError(f"{p} is not an OpenCV FileStorage file") from exc
-    if not fs.isOpened():
-        raise ValueError(f"{p} is not an OpenCV FileStorage file")
+    fs = open_filestorage(p)  # SessionError (a ValueError) when missing or not FileStorage
     try:
         def get(*keys: str) -> np.ndarray:
             for k in keys:

@@ -188,6 +188,28 @@ def save_calibration(path: str | os.PathLike, calib: Calibration) -> None:
             os.unlink(tmp)
 
 
+def open_filestorage(path: str | os.PathLike):
+    """Open an OpenCV FileStorage file for reading, with a clear error if it cannot be.
+
+    Raises
+    ------
+    SessionError
+        The file is missing or is not an OpenCV FileStorage (YAML/XML) file.
+    """
+    import cv2
+
+    path = Path(path)
+    if not path.is_file():
+        raise SessionError(f"calibration file is missing: {path}")
+    try:
+        fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
+    except (cv2.error, SystemError) as exc:
+        raise SessionError(f"{path} is not an OpenCV FileStorage file") from exc
+    if not fs.isOpened():
+        raise SessionError(f"{path} is not an OpenCV FileStorage file")
+    return fs
+
+
 def load_calibration(path: str | os.PathLike, *, camera_size: tuple[int, int] | None = None
                      ) -> Calibration:
     """Read a calibration written by :func:`save_calibration` (or by hand).
@@ -205,17 +227,8 @@ def load_calibration(path: str | os.PathLike, *, camera_size: tuple[int, int] | 
     SessionError
         Missing file, missing keys (named), wrong shapes, or a size mismatch.
     """
-    import cv2
-
     path = Path(path)
-    if not path.is_file():
-        raise SessionError(f"calibration file is missing: {path}")
-    try:
-        fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
-    except (cv2.error, SystemError) as exc:
-        raise SessionError(f"{path} is not an OpenCV FileStorage file") from exc
-    if not fs.isOpened():
-        raise SessionError(f"{path} is not an OpenCV FileStorage file")
+    fs = open_filestorage(path)
 
     def mat(key: str, shape: tuple[int, ...] | None, required: bool = True) -> np.ndarray | None:
         node = fs.getNode(key)
