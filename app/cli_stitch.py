@@ -13,14 +13,12 @@ Register with ``cli_stitch.add_commands(sub)`` in :func:`fringescan.app.cli.buil
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
 from typing import Any
 
 EXIT_USAGE = 2
-MODEL_DIR = "model"
 
 
 def _fail(msg: str) -> int:
@@ -50,160 +48,65 @@ def _progress(desc: str, quiet: bool) -> Any:
     return TqdmProgress(desc, disable=quiet)
 
 
-def _load_views(session: Any) -> tuple[list, list[float], list[int]]:
-    from fringescan.processing.registration import read_session_views
-
-    d = read_session_views(session)
-    return d["clouds"], d["angles_deg"], d["views"]
-
-
 def cmd_stitch(args: argparse.Namespace) -> int:
     """Register the views of a session and write model/registration.json."""
+    from fringescan.processing.model import model_paths, stitch_session
+    from fringescan.processing.session import Session
 
-    import numpy as np
-
-    from fringescan.processing.registration import register_views, turntable_poses
-    from fringescan.processing.session import Session, atomic_write_text
-
-    session = Session.open(args.session)
-    calib = session.calibration
-    views, angles, indices = _load_views(session)
-    if len(views) < 2:
-        return _fail(f"{args.session} has {len(views)} view(s); stitching needs at least two")
+    calib = Session.open(args.session).calibration
     if calib.turntable_axis_point is None or calib.turntable_axis_direction is None:
-        # Views placed by hand: no prior; every view's check fails and FPFH + RANSAC
-        # global registration against its predecessor seeds the same refinement.
         print("no turntable axis in the calibration: registering the views globally "
               "(FPFH + RANSAC), in the order they were captured")
-        prior = np.repeat(np.eye(4)[None], len(views), axis=0)
-    else:
-        prior = turntable_poses(angles, calib.turntable_axis_point,
-                                calib.turntable_axis_direction)
     bar = _progress(f"stitch {Path(args.session).name}", args.quiet)
     t0 = time.time()
-    result = register_views(views, prior, voxel_mm=args.voxel_mm, min_fitness=args.min_fitness,
-                            method="colored" if args.colored else "point_to_plane",
-                            rng=args.seed, progress=bar)
-    bar.close()
-    doc = result.to_dict()
-    doc["views"] = indices
-    doc["angles_deg"] = angles
-    out = Path(args.session) / MODEL_DIR / "registration.json"
-    atomic_write_text(out, json.dumps(doc, indent=1, default=float))
-    for idx, d in zip(indices, result.diagnostics, strict=True):
+    try:
+        doc = stitch_session(args.session, voxel_mm=args.voxel_mm,
+                             min_fitness=args.min_fitness, colored=args.colored,
+                             seed=args.seed, progress=bar)
+    finally:
+        bar.close()
+    indices = doc["views"]
+    for idx, d in zip(indices, doc["diagnostics"], strict=True):
         res = "-" if d["residual_mm"] is None else f"{d['residual_mm']:.3f} mm"
         flag = f"  RESCAN: {d['reason']}" if d["rescan"] else ""
         print(f"view {idx}: start {d['initialisation']}, residual {res}, correction "
               f"{d['correction_deg']:.3f} deg / {d['correction_mm']:.3f} mm{flag}")
-    if result.loop_closure_deg is not None:
-        print(f"loop closure before optimisation: {result.loop_closure_deg:.4f} deg, "
-              f"{result.loop_closure_mm:.4f} mm")
-    print(f"registered {len(views)} views in {time.time() - t0:.1f} s -> {out}")
-    rescan = [i for i, d in zip(indices, result.diagnostics, strict=True) if d["rescan"]]
+    if doc.get("loop_closure_deg") is not None:
+        print(f"loop closure before optimisation: {doc['loop_closure_deg']:.4f} deg, "
+              f"{doc['loop_closure_mm']:.4f} mm")
+    out = model_paths(args.session)["registration"]
+    print(f"registered {len(indices)} views in {time.time() - t0:.1f} s -> {out}")
+    rescan = [i for i, d in zip(indices, doc["diagnostics"], strict=True) if d["rescan"]]
     if rescan:
         print(f"views to rescan: {rescan}", file=sys.stderr)
     return 0
 
 
-def _registration(session_path: str) -> dict:
-    path = Path(session_path) / MODEL_DIR / "registration.json"
-    if not path.is_file():
-        raise FileNotFoundError(f"{path} is missing; run `fringescan stitch {session_path}` "
-                                "first")
-    return json.loads(path.read_text())
-
-
 def cmd_mesh(args: argparse.Namespace) -> int:
     """Fuse the registered views into a watertight mesh (model/mesh.ply)."""
-    import numpy as np
+    from fringescan.processing.model import mesh_session, model_paths
 
-    from fringescan.processing.export import ply_bytes
-    from fringescan.processing.meshing import (
-        blend_vertex_colors,
-        decimate_mesh,
-        fuse_views,
-        mesh_properties,
-        poisson_mesh,
-        smooth_mesh,
-    )
-    from fringescan.processing.session import Session, atomic_write_bytes, atomic_write_text
-
-    session = Session.open(args.session)
-    reg = _registration(args.session)
-    views, _, indices = _load_views(session)
-    if indices != reg["views"]:
-        return _fail("the views changed since `fringescan stitch`; run it again")
-    poses = np.asarray(reg["poses"])
-    merged = [d["merged"] for d in reg["diagnostics"]]
     t0 = time.time()
-    pts, nrm, _ = fuse_views(views, poses, merged)
-    mesh, _ = poisson_mesh(pts, nrm, depth=args.depth, density_quantile=args.trim,
-                           voxel_mm=args.voxel_mm)
-    if args.smooth:
-        mesh = smooth_mesh(mesh, args.smooth)
-    if args.triangles:
-        mesh = decimate_mesh(mesh, args.triangles)
-    if all(v.colors is not None for v in views):
-        col = blend_vertex_colors(mesh.vertices, views, poses, merged=merged,
-                                  radius_mm=2.0 * args.voxel_mm)
-        mesh.vertex_colors = np.nan_to_num(col, nan=0.5)
-    out = Path(args.session) / MODEL_DIR / "mesh.ply"
-    atomic_write_bytes(out, ply_bytes(mesh))
-    props = mesh_properties(mesh)
-    props["parameters"] = {"depth": args.depth, "trim": args.trim, "voxel_mm": args.voxel_mm,
-                           "smooth": args.smooth, "triangles": args.triangles}
-    atomic_write_text(out.with_suffix(".json"), json.dumps(props, indent=1))
+    props = mesh_session(args.session, depth=args.depth, trim=args.trim,
+                         voxel_mm=args.voxel_mm, smooth=args.smooth, triangles=args.triangles)
     print(f"mesh: {props['triangles']} triangles, watertight {props['watertight']}, area "
           f"{props['area_mm2']:.0f} mm^2, volume {props['volume_mm3']:.0f} mm^3 "
-          f"({time.time() - t0:.1f} s) -> {out}")
+          f"({time.time() - t0:.1f} s) -> {model_paths(args.session)['mesh']}")
     return 0
 
 
 def cmd_export(args: argparse.Namespace) -> int:
     """Export model/mesh.ply as STL, PLY, OBJ, GLB or STEP with a provenance sidecar."""
-    import numpy as np
+    import json
 
-    from fringescan.processing.export import export_mesh, file_sha256
-    from fringescan.processing.meshing import Mesh, decimate_mesh
-    from fringescan.processing.session import Session
+    from fringescan.processing.model import export_session_mesh
 
-    session = Session.open(args.session)
-    src = Path(args.session) / MODEL_DIR / "mesh.ply"
-    if not src.is_file():
-        return _fail(f"{src} is missing; run `fringescan mesh {args.session}` first")
-    import open3d as o3d
-
-    m = o3d.io.read_triangle_mesh(str(src))
-    mesh = Mesh.from_open3d(m)
-    if args.format == "step":
-        mesh = decimate_mesh(mesh, args.step_triangles)
-    out = Path(args.output) if args.output else src.with_suffix("." + args.format)
-    reg = _registration(args.session)
-    mesh_info = src.with_suffix(".json")
-    params = {"registration": reg.get("parameters"),
-              "mesh": json.loads(mesh_info.read_text()).get("parameters")
-              if mesh_info.is_file() else None,
-              "export": {"format": args.format, "step_triangles": args.step_triangles,
-                         "texture_size_px": args.texture_size}}
-    hashes = {}
-    for v in session.views:
-        for i in range(len(v.get("frames", []))):
-            p = session.frame_path(v["index"], i)
-            if p.is_file():
-                hashes[str(p.relative_to(session.root))] = file_sha256(p)
-    texture = args.texture_size > 0
-    if texture and args.format not in ("obj", "glb"):
-        return _fail(f"--texture-size applies to OBJ and GLB only, not {args.format}")
-    if texture and mesh.vertex_colors is None:
-        return _fail(f"{src} has no vertex colours to bake into a texture; rerun "
-                     "`fringescan mesh` on views with colour, or drop --texture-size")
-    files = export_mesh(out, mesh, args.format, texture=texture,
-                        texture_size_px=args.texture_size or 2048, provenance={
-        "parameters": params, "calibration": session.calibration.to_dict(),
-        "frame_hashes": hashes, "extra": {"poses": reg.get("poses"),
-                                          "views": reg.get("views")}})
-    print(f"wrote {', '.join(str(f) for f in files)} ({len(mesh.triangles)} triangles, mm; "
-          f"{int(np.sum([1 for _ in hashes]))} frame hashes)")
+    files = export_session_mesh(args.session, args.format, args.output,
+                                step_triangles=args.step_triangles,
+                                texture_size_px=args.texture_size)
+    prov = json.loads(files[-1].read_text(encoding="utf-8"))
+    print(f"wrote {', '.join(str(f) for f in files)} (mm; "
+          f"{len(prov.get('frame_hashes') or {})} frame hashes)")
     return 0
 
 

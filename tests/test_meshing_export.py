@@ -176,6 +176,15 @@ def test_cli_scan_process_stitch_mesh_export(tmp_path, capsys):
     assert glb_side["extra"]["texture"]["size_px"] == 256
     assert glb_side["raw_frames_sha256"] == side["raw_frames_sha256"]
     assert _cli(["export", str(s), "--format", "stl", "--texture-size", "256"]) == 2
+    # the viewing copy the window shows: decimated to its budget, UV-mapped, its atlas beside it
+    from fringescan.processing.model import model_paths, texture_session
+
+    files = texture_session(s, triangles=3000, texture_size_px=256)
+    obj = model_paths(s)["textured"]
+    assert files[0] == obj and obj.with_suffix(".png").is_file()
+    lines = obj.read_text().splitlines()
+    n_faces = sum(ln.startswith("f ") for ln in lines)
+    assert 0 < n_faces <= 3000 and any(ln.startswith("vt ") for ln in lines)
     back = read_step_properties(s / "model" / "mesh.step")
     assert back["solids"] == 1
     assert _cli(["export", str(s), "--format", "stl", "--output",
