@@ -6,10 +6,12 @@ window opens before the heavy modules load: the VTK viewport (pyvista, VTK) is
 created just after the window is shown, and open3d loads when the first capture starts.
 
 Layout: the session panel on the left (device, object, protocol, bit depth
-with the Table 4.1 frame rate, exposure, the ring of turntable views, capture,
-process, rescan and cancel); tabs for the 3D viewport, the image views and the
-processing-graph editor; File menu for projects (new, open, save, recent),
-sessions, graphs and exports (clouds and meshes as PLY/OBJ/STL/VTP, screenshots).
+with the Table 4.1 frame rate, exposure, live preview, the ring of turntable
+views, capture, process, rescan, stitch + mesh and cancel); tabs for the 3D
+viewport with its cutting plane and cross-section profile, the image views,
+the processing-graph editor and the live camera image; File menu for projects
+(new, open, save, recent), sessions, graphs and exports (the stitched mesh as
+STL/PLY/OBJ/GLB/STEP, shown clouds and meshes as PLY/OBJ/STL/VTP, screenshots).
 """
 
 from __future__ import annotations
@@ -29,18 +31,21 @@ from PySide6.QtWidgets import (
     QFileDialog,
     QMainWindow,
     QMessageBox,
+    QSplitter,
     QTabWidget,
 )
 
 from fringescan.app.graph_editor import GraphEditor
 from fringescan.app.image_views import ImageViews
+from fringescan.app.live_preview import LivePreview
 from fringescan.app.project import Project, RecentFiles, load_project, save_project
+from fringescan.app.section_view import SectionTool
 from fringescan.app.session_panel import CaptureSettings, SessionPanel
 from fringescan.app.viewport import Viewport
 
 __all__ = ["MainWindow", "main"]
 
-TAB_VIEWPORT, TAB_IMAGES, TAB_GRAPH = 0, 1, 2
+TAB_VIEWPORT, TAB_IMAGES, TAB_GRAPH, TAB_LIVE = 0, 1, 2, 3
 
 
 def _default_graph_document() -> dict:
@@ -77,13 +82,28 @@ class MainWindow(QMainWindow):
         self.addDockWidget(Qt.LeftDockWidgetArea, dock)
 
         self.viewport = Viewport()
+        self.section_tool = SectionTool(self.viewport)
+        view3d = QSplitter(Qt.Horizontal)
+        view3d.addWidget(self.viewport)
+        view3d.addWidget(self.section_tool)
+        view3d.setStretchFactor(0, 1)
+        view3d.setStretchFactor(1, 0)
+        view3d.setCollapsible(0, False)
+        view3d.setSizes([1000, 380])
         self.images = ImageViews()
         self.editor = GraphEditor(registry=registry, document=_default_graph_document())
+        self.live = LivePreview()
         self.tabs = QTabWidget()
-        self.tabs.addTab(self.viewport, "3D view")
+        self.tabs.addTab(view3d, "3D view")
         self.tabs.addTab(self.images, "Images")
         self.tabs.addTab(self.editor, "Processing graph")
+        self.tabs.addTab(self.live, "Live")  # last: saved projects keep their tab indices
         self.setCentralWidget(self.tabs)
+        self.session_panel.live_requested.connect(self._start_live)
+        # the preview never competes with a capture or a stitch for the CPU
+        self.session_panel.busy_changed.connect(lambda busy: busy and self.live.stop(wait=False))
+        # the exposure chosen live is the exposure captured with
+        self.live.exposure.valueChanged.connect(self.session_panel.exposure.setValue)
 
         self.session_panel.graph_provider = self.editor.graph_copy
         self.editor.overrides_provider = self.run_overrides
@@ -91,6 +111,7 @@ class MainWindow(QMainWindow):
         self.session_panel.view_selected.connect(self.images.set_view)
         self.session_panel.view_processed.connect(self._view_processed)
         self.session_panel.process_finished.connect(self._process_finished)
+        self.session_panel.model_finished.connect(self._model_finished)
         self.session_panel.capture_finished.connect(lambda *_: self.images.refresh())
         self.session_panel.work_failed.connect(lambda m: self.statusBar().showMessage(m, 10000))
         self.editor.run_finished.connect(self._graph_run_finished)
@@ -121,6 +142,7 @@ class MainWindow(QMainWindow):
         self._action(m, "Open graph...", self.editor.open_dialog)
         self._action(m, "Save graph as...", self.editor.save_dialog)
         m.addSeparator()
+        self._action(m, "Export mesh (STL, PLY, OBJ, GLB, STEP)...", self._export_mesh_dialog)
         self._action(m, "Export shown clouds and meshes...", self._export_dialog)
         self._action(m, "Export screenshot...", self._screenshot_dialog)
         m.addSeparator()
@@ -153,8 +175,10 @@ class MainWindow(QMainWindow):
     def closeEvent(self, event: Any) -> None:  # noqa: D102
         self.session_panel.cancel()
         self.editor.cancel()
+        self.live.stop()
         self.session_panel.wait(20000)
         self.editor.wait(20000)
+        self.section_tool.set_enabled(False)
         self.viewport.close_interactor()
         super().closeEvent(event)
 
@@ -162,18 +186,50 @@ class MainWindow(QMainWindow):
     def _session_changed(self, path: str) -> None:
         self.images.set_session(path)
         self.setWindowTitle(f"fringescan - {Path(path).name}")
+        if self.viewport.plotter is None:  # the viewport starts after the window shows
+            QTimer.singleShot(200, lambda: self._show_results(path))
+        else:
+            self._show_results(path)
+
+    def _show_results(self, path: str) -> None:
+        """Show a session's view clouds and, when it has one, its textured model."""
+        if path != self.session_panel.session_path:
+            return
+        self.viewport.ensure_interactor()
+        from fringescan.processing.model import model_paths
+
+        if model_paths(path)["textured"].is_file():
+            self.viewport.show_clouds.setChecked(False)  # the model hides the clouds
         if any((Path(path) / v["folder"] / "results" / "points.ply").is_file()
                for v in self.images.session.views):
             self.viewport.show_session(path)
+        if "model" in self.viewport.actor_names():
+            self.viewport.remove("model")
+        self.viewport.show_model(path)
+
+    def _start_live(self, obj: str, exposure_ms: float) -> None:
+        """Show the live camera image of the virtual rig (the session's object and exposure)."""
+        self.tabs.setCurrentWidget(self.live)
+        if self.live.is_running:
+            self.live.set_object(obj)
+            self.live.set_exposure(exposure_ms)
+        else:
+            self.live.start(object=obj, exposure_ms=exposure_ms)
 
     def _view_processed(self, view: int, result: dict) -> None:
         self.images.set_maps(view, result.get("maps", {}))
 
     def _process_finished(self, results: dict) -> None:
         if self.session_panel.session_path:
-            shown = self.viewport.show_session(self.session_panel.session_path)
-            self.statusBar().showMessage(f"showing {len(shown)} view clouds", 10000)
             self.session_panel.open_session(self.session_panel.session_path)
+            self.statusBar().showMessage(f"processed {len(results)} views", 10000)
+
+    def _model_finished(self, result: dict) -> None:
+        path = self.session_panel.session_path
+        if path:
+            self.tabs.setCurrentIndex(TAB_VIEWPORT)
+            self.viewport.show_model(path)
+            self.statusBar().showMessage(self.session_panel.last_message, 20000)
 
     def _graph_run_finished(self, results: dict) -> None:
         """Show the last cloud the graph produced, placed by the turntable like the views."""
@@ -309,6 +365,28 @@ class MainWindow(QMainWindow):
                 self.open_session(name)
             except ValueError as exc:
                 QMessageBox.warning(self, "fringescan", str(exc))
+
+    def _export_mesh_dialog(self) -> None:
+        from fringescan.processing.model import model_paths
+
+        path = self.session_panel.session_path
+        if not path or not model_paths(path)["mesh"].is_file():
+            QMessageBox.information(self, "fringescan", "No mesh yet: capture, process, then "
+                                    "Stitch + mesh in the session panel.")
+            return
+        filters = ("STL (*.stl);;PLY with colours (*.ply);;OBJ textured (*.obj);;"
+                   "glTF binary textured (*.glb);;STEP (*.step)")
+        name, chosen = QFileDialog.getSaveFileName(self, "Export mesh (mm)",
+                                                   str(model_paths(path)["mesh"].parent),
+                                                   filters)
+        if not name:
+            return
+        fmt = Path(name).suffix.lstrip(".").lower()
+        if fmt not in ("stl", "ply", "obj", "glb", "step", "stp"):
+            fmt = chosen.split("*.")[-1].rstrip(")")
+            name = f"{name}.{fmt}"
+        self.session_panel.export_mesh(name, fmt, texture_px=2048 if fmt in ("obj", "glb")
+                                       else 0)
 
     def _export_dialog(self) -> None:
         folder = QFileDialog.getExistingDirectory(self, "Export into folder")

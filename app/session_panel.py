@@ -388,13 +388,25 @@ def _child_main(kind: str, kwargs: dict, queue: Any, cancel: Any) -> None:
     from fringescan.processing.progress import Cancelled
 
     if hasattr(os, "nice"):
-        os.nice(5)  # background work: the window (and the X server) keep the CPU first
+        os.nice(10)  # background work: the window (and the X server) keep the CPU first
+    # OpenMP threads (Open3D's ICP and Poisson) sleep instead of spinning while they wait,
+    # so they leave the cores to the window between their parallel regions.
+    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     progress = _QueueProgress(queue, cancel)
     try:
         if kind == "capture":
             result = capture_views(progress=progress,
                                    on_view=lambda v, s: queue.put(("view", v, s, None)),
                                    **kwargs)
+        elif kind == "model":
+            from fringescan.processing.model import build_model
+
+            result = build_model(progress=progress, **kwargs)
+        elif kind == "export":
+            from fringescan.processing.model import export_session_mesh
+
+            progress.update(0.0, f"exporting {kwargs.get('fmt', '')}")
+            result = [os.fspath(p) for p in export_session_mesh(**kwargs)]
         else:
             result = process_views(progress=progress,
                                    on_view=lambda v, r: queue.put(("view", v, "processed", r)),
@@ -589,11 +601,15 @@ class SessionPanel(QWidget):
     view_selected(int)
     view_processed(int, object)
         A view's result (see :func:`process_views`), as soon as that view is done.
-    capture_finished(object), process_finished(object)
-        The list of captured views / the dict of processed results.
+    capture_finished(object), process_finished(object), model_finished(object),
+    export_finished(object)
+        The list of captured views / the dict of processed results / what
+        :func:`fringescan.processing.model.build_model` returned / the files exported.
     work_failed(str)
         A capture or processing failed or was cancelled (the message says which).
     busy_changed(bool)
+    live_requested(str, float)
+        The user asked for the live preview of this object at this exposure (ms).
     """
 
     session_changed = Signal(str)
@@ -601,6 +617,9 @@ class SessionPanel(QWidget):
     view_processed = Signal(int, object)
     capture_finished = Signal(object)
     process_finished = Signal(object)
+    model_finished = Signal(object)
+    export_finished = Signal(object)
+    live_requested = Signal(str, float)
     work_failed = Signal(str)
     busy_changed = Signal(bool)
 
@@ -658,11 +677,21 @@ class SessionPanel(QWidget):
         self.capture_button = QPushButton("Capture")
         self.process_button = QPushButton("Process")
         self.rescan_button = QPushButton("Rescan view")
+        self.live_button = QPushButton("Live preview")
+        self.live_button.setToolTip("show the live camera image and its histogram to set the "
+                                    "exposure before capturing")
+        self.live_button.clicked.connect(lambda: self.live_requested.emit(
+            self.object.currentText(), float(self.exposure.value())))
+        self.model_button = QPushButton("Stitch + mesh")
+        self.model_button.setToolTip(
+            "register the processed views (turntable prior, checked ICP, loop closure), fuse "
+            "them into a watertight mesh and texture it: SESSION/model/")
         self.cancel_button = QPushButton("Cancel")
         self.cancel_button.setEnabled(False)
         self.capture_button.clicked.connect(lambda: self.capture())
         self.process_button.clicked.connect(lambda: self.process())
         self.rescan_button.clicked.connect(lambda: self.rescan())
+        self.model_button.clicked.connect(lambda: self.build_model())
         self.cancel_button.clicked.connect(self.cancel)
         self.progress = QProgressBar()
         self.progress.setRange(0, 1000)
@@ -684,13 +713,16 @@ class SessionPanel(QWidget):
         row.addWidget(browse)
         form.addRow("session", row)
         buttons = QHBoxLayout()
-        for b in (self.capture_button, self.process_button, self.rescan_button,
-                  self.cancel_button):
+        for b in (self.capture_button, self.process_button, self.rescan_button):
             buttons.addWidget(b)
+        buttons2 = QHBoxLayout()
+        for b in (self.live_button, self.model_button, self.cancel_button):
+            buttons2.addWidget(b)
         lay = QVBoxLayout(self)
         lay.addLayout(form)
         lay.addWidget(self.ring, 1)
         lay.addLayout(buttons)
+        lay.addLayout(buttons2)
         lay.addWidget(self.progress)
         lay.addWidget(self.status)
 
@@ -788,7 +820,7 @@ class SessionPanel(QWidget):
         w.was_cancelled.connect(lambda: self._on_failed(f"{kind} cancelled"))
         w.finished.connect(self._on_thread_finished)
         self._worker = w
-        for b in (self.capture_button, self.process_button, self.rescan_button):
+        for b in self._work_buttons():
             b.setEnabled(False)
         self.cancel_button.setEnabled(True)
         self.progress.setValue(0)
@@ -841,6 +873,43 @@ class SessionPanel(QWidget):
         return self._start("process", {"session_path": path, "views": views,
                                        "graph": None if graph is None else graph.to_dict()})
 
+    def build_model(self, texture_triangles: int = 40000, texture_px: int = 1024,
+                    depth: int = 8) -> bool:
+        """Stitch, mesh and texture the processed views on a worker (``SESSION/model/``).
+
+        As ``fringescan stitch``, ``fringescan mesh`` and a textured viewing
+        copy (:func:`fringescan.processing.model.build_model`); views the
+        registration asks to rescan are flagged on the ring.
+        """
+        path = self._folder()
+        if path is None:
+            return False
+        self._say("stitching and meshing...")
+        return self._start("model", {"session_path": path, "mesh": {"depth": int(depth)},
+                                     "texture": {"triangles": int(texture_triangles),
+                                                 "texture_size_px": int(texture_px)}})
+
+    def export_mesh(self, output: str | os.PathLike, fmt: str | None = None,
+                    texture_px: int = 0) -> bool:
+        """Export the session's mesh (``model/mesh.ply``) on a worker, as ``fringescan export``.
+
+        ``fmt`` defaults to the suffix of ``output`` (stl, ply, obj, glb, step);
+        ``texture_px`` > 0 bakes a texture atlas (OBJ and GLB).
+        """
+        path = self._folder()
+        if path is None:
+            return False
+        fmt = (fmt or Path(output).suffix.lstrip(".")).lower()
+        fmt = "step" if fmt == "stp" else fmt
+        self._say(f"exporting {Path(output).name}...")
+        return self._start("export", {"session_path": path, "fmt": fmt,
+                                      "output": os.fspath(output),
+                                      "texture_size_px": int(texture_px)})
+
+    def _work_buttons(self) -> tuple:
+        return (self.capture_button, self.process_button, self.rescan_button,
+                self.model_button)
+
     def cancel(self) -> None:
         """Ask the running capture or processing to stop."""
         if self._worker is not None:
@@ -867,6 +936,24 @@ class SessionPanel(QWidget):
             if self.session_path:
                 self.open_session(self.session_path)
             self.capture_finished.emit(result)
+        elif self._kind == "export":
+            self._say("exported " + ", ".join(Path(p).name for p in result))
+            self.export_finished.emit(result)
+        elif self._kind == "model":
+            reg = result["registration"]
+            for v, d in zip(reg["views"], reg["diagnostics"], strict=True):
+                if d["rescan"]:
+                    self.ring.set_state(int(v), "flagged", f"registration: {d['reason']}")
+            m = result["mesh"]
+            text = (f"model: {m['triangles']} triangles, watertight {m['watertight']}, "
+                    f"area {m['area_mm2']:.0f} mm^2, volume {m['volume_mm3'] / 1000:.0f} cm^3")
+            if reg.get("loop_closure_deg") is not None:
+                text += (f"; loop closure {reg['loop_closure_deg']:.3f} deg / "
+                         f"{reg['loop_closure_mm']:.3f} mm")
+            if result["rescan"]:
+                text += f"; rescan views {result['rescan']}"
+            self._say(text)
+            self.model_finished.emit(result)
         else:
             self._say(f"processed views {sorted(result)}")
             self.process_finished.emit(result)
@@ -890,7 +977,7 @@ class SessionPanel(QWidget):
         w, self._worker = self._worker, None
         if w is not None:
             w.deleteLater()
-        for b in (self.capture_button, self.process_button, self.rescan_button):
+        for b in self._work_buttons():
             b.setEnabled(True)
         self.cancel_button.setEnabled(False)
         self.busy_changed.emit(False)

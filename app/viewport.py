@@ -19,12 +19,14 @@ from __future__ import annotations
 
 import os
 from collections.abc import Mapping
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-from PySide6.QtCore import Signal
+from PySide6.QtCore import QThread, QTimer, Signal
 from PySide6.QtWidgets import (
+    QCheckBox,
     QComboBox,
     QDoubleSpinBox,
     QHBoxLayout,
@@ -34,7 +36,12 @@ from PySide6.QtWidgets import (
     QWidget,
 )
 
-__all__ = ["STANDARD_VIEWS", "Viewport", "cloud_in_object_frame", "nearest_point_text"]
+__all__ = ["DISPLAY_BUDGET", "STANDARD_VIEWS", "Viewport", "cloud_in_object_frame",
+           "nearest_point_text"]
+
+# Points drawn at most for a session's view clouds: llvmpipe (software OpenGL, no
+# multisampling) draws 200k points in about 60 ms a frame (measured on the 2-core machine).
+DISPLAY_BUDGET = 200_000
 
 # Camera placements relative to the scene centre c and size d (camera frame: y down).
 STANDARD_VIEWS = ("camera", "top", "side", "isometric")
@@ -113,10 +120,22 @@ class Viewport(QWidget):
     """
 
     picked = Signal(object, str)
+    clouds_shown = Signal(object)
+    model_shown = Signal(str)
 
     def __init__(self, parent: QWidget | None = None) -> None:
         super().__init__(parent)
         self.plotter: Any = None
+        self._generation = 0
+        self._loader: Any = None
+        self._mesh_loader: Any = None
+        self._pending: list[str] = []
+        self._expected: list[str] = []
+        self._first_cloud = True
+        self._camera_set = False
+        self._mesh_style: dict[str, dict] = {}
+        self.warmed = False  # the first frames (shader compilation) are drawn
+        self._warm_tries = 0
         self._data: dict[str, Any] = {}  # name -> pyvista dataset shown
         self._kinds: dict[str, str] = {}  # name -> "cloud" | "mesh"
         self.pick_text = ""
@@ -132,6 +151,10 @@ class Viewport(QWidget):
         self.view_box = QComboBox()
         self.view_box.addItems(list(STANDARD_VIEWS))
         self.view_box.activated.connect(lambda i: self.set_standard_view(STANDARD_VIEWS[i]))
+        self.show_clouds = QCheckBox("view clouds")
+        self.show_clouds.setChecked(True)
+        self.show_clouds.setToolTip("show the per-view point clouds (placed by the turntable)")
+        self.show_clouds.toggled.connect(self._set_clouds_visible)
         reset = QPushButton("Reset view")
         reset.clicked.connect(self.reset_view)
         self.info = QLabel("pick a point (right click) to read its coordinates")
@@ -144,6 +167,7 @@ class Viewport(QWidget):
         bar.addWidget(QLabel("view"))
         bar.addWidget(self.view_box)
         bar.addWidget(reset)
+        bar.addWidget(self.show_clouds)
         bar.addStretch(1)
         self._layout = QVBoxLayout(self)
         self._layout.setContentsMargins(0, 0, 0, 0)
@@ -162,7 +186,12 @@ class Viewport(QWidget):
             pv.global_theme.allow_empty_mesh = True
             # No auto-update timer: renders happen after changes, on the GUI thread only
             # (a 5 Hz re-render of a large cloud would hold the GIL and slow the workers).
-            self.plotter = QtInteractor(self, auto_update=False)
+            # No multisampling by default: with software OpenGL (llvmpipe, no GPU) 4x MSAA
+            # makes every frame 3-8 times slower (an empty frame 36 ms instead of 4 ms, 200k
+            # points 180 ms instead of 58). FRINGESCAN_MULTISAMPLES=4 turns it back on.
+            self.plotter = QtInteractor(
+                self, auto_update=False,
+                multi_samples=int(os.environ.get("FRINGESCAN_MULTISAMPLES", "1")))
             self.plotter.set_background("#f4f4f4")
             self.plotter.show_axes()
             self._layout.replaceWidget(self._placeholder, self.plotter.interactor)
@@ -171,13 +200,60 @@ class Viewport(QWidget):
             self.plotter.enable_point_picking(callback=self._on_pick, show_message=False,
                                               use_picker=True, left_clicking=False,
                                               show_point=False)
+            QTimer.singleShot(300, self._warm_up)
         return self.plotter
 
+    def _warm_up(self) -> None:
+        """Draw a tiny cloud and a tiny textured mesh once, the way real ones are drawn.
+
+        The first frame of each kind compiles its shaders and sets up the colour
+        lookup (0.1-0.2 s with software OpenGL); paying that just after start-up
+        keeps it out of the moment a capture's clouds or a stitched mesh first
+        appear. Runs once the interactor is on screen (a hidden one draws nothing).
+        """
+        import cv2  # noqa: F401 (the first session read loads it: here, not then)
+        import pyvista as pv
+
+        if self.plotter is None:
+            return
+        if not self.plotter.interactor.isVisible():
+            self._warm_tries += 1
+            if self._warm_tries < 20:
+                QTimer.singleShot(500, self._warm_up)
+            return
+        pts = np.array([[0.0, 0, 1000], [1, 0, 1000], [0, 1, 1000]])
+        self.show_cloud("_warm_cloud", pts, {"intensity": np.arange(3.0)}, render=False)
+        tri = pv.Plane(center=(0, 0, 1000), i_resolution=1, j_resolution=1)
+        self.show_mesh(tri, name="_warm_mesh", texture=np.full((4, 4, 3), 128, np.uint8),
+                       render=False)
+        self.plotter.render()
+        for name in ("_warm_cloud", "_warm_mesh"):
+            self.remove(name, render=False)
+        for title in list(self.plotter.scalar_bars.keys()):
+            self.plotter.remove_scalar_bar(title, render=False)
+        self.plotter.render()
+        self.warmed = True
+
     def close_interactor(self) -> None:
-        """Close the VTK render window and interactor (call before the window goes)."""
+        """Stop the loaders; close the VTK render window and interactor (before the window goes)."""
+        for loader in (self._loader, self._mesh_loader):
+            try:
+                if loader is not None:
+                    loader.requestInterruption()
+                    loader.wait(10000)
+            except RuntimeError:  # already deleted by Qt (deleteLater after it finished)
+                pass
+        self._loader = self._mesh_loader = None
         if self.plotter is not None:
             self.plotter.close()
             self.plotter = None
+
+    def showEvent(self, event: Any) -> None:  # noqa: D102
+        super().showEvent(event)
+        # The first frame after the view is shown again (a tab switch) re-creates the
+        # render buffers; draw it now, on the user's click, not when new data arrives.
+        if self.plotter is not None:
+            QTimer.singleShot(0, lambda: self.plotter is not None and self.plotter.render())
 
     def closeEvent(self, event: Any) -> None:  # noqa: D102
         self.close_interactor()
@@ -189,16 +265,33 @@ class Viewport(QWidget):
         return sorted(self._data)
 
     def clear(self) -> None:
-        """Remove every cloud and mesh."""
+        """Remove every cloud and mesh (and forget a restored camera)."""
+        self._generation += 1
+        self._pending = []
+        self._camera_set = False
         for name in list(self._data):
             self.remove(name)
 
-    def remove(self, name: str) -> None:
+    def remove(self, name: str, render: bool = True) -> None:
         """Remove one cloud or mesh."""
         self._data.pop(name, None)
         self._kinds.pop(name, None)
         if self.plotter is not None:
             self.plotter.remove_actor(name, render=False)
+            if render:
+                self.plotter.render()
+
+    def _set_clouds_visible(self, visible: bool, render: bool = True) -> None:
+        if self.plotter is None:
+            return
+        for name, kind in self._kinds.items():
+            if kind == "cloud" and name in self.plotter.renderer.actors:
+                self.plotter.renderer.actors[name].SetVisibility(bool(visible))
+        for title in list(self.plotter.scalar_bars.keys()):  # the clouds' colour scale
+            if not any(self._mesh_style.get(n, {}).get("scalars") and title.startswith(
+                    self._mesh_style[n]["scalars"]) for n in self._mesh_style):
+                self.plotter.scalar_bars[title].SetVisibility(bool(visible))
+        if render:
             self.plotter.render()
 
     def show_cloud(self, name: str, points: np.ndarray,
@@ -217,51 +310,140 @@ class Viewport(QWidget):
         self._kinds[name] = "cloud"
         self._draw(name, render=render)
 
-    def show_session(self, session_path: str | os.PathLike, every: int = 2) -> list[str]:
+    def show_session(self, session_path: str | os.PathLike, budget: int = DISPLAY_BUDGET,
+                     block: bool = False) -> list[str]:
         """Show the ``results/points.ply`` of every processed view of a session.
 
         Clouds are placed by the turntable (module docstring) when the
-        calibration has its axis; ``every`` keeps every n-th point. Returns the
-        names shown (``view_NNN``).
+        calibration has its axis. At most ``budget`` points are drawn in all
+        (every n-th point of each view, the same n for all): a software-rendered
+        frame of 200k points takes about 60 ms, of a million 0.3 s. The files
+        are read and thinned on a worker thread and handed to VTK one view per
+        event-loop turn, so the window stays responsive; :attr:`clouds_shown`
+        fires with the names once all are drawn (``block=True``: read here and
+        return when drawn). Returns the names that will be shown (``view_NNN``).
         """
         from fringescan.processing.session import Session
 
         s = Session.open(session_path)
         calib = s.calibration
-        shown = []
+        jobs = []
         for v in s.views:
             ply = s.results_dir(v["index"]) / "points.ply"
-            name = f"view_{int(v['index']):03d}"
-            if not ply.is_file():
-                if name in self._data:
-                    self.remove(name)
-                continue
-            self.show_view_ply(name, ply, float(v.get("angle_deg", 0.0)),
-                               calib.turntable_axis_point, calib.turntable_axis_direction,
-                               every=every, render=False)
-            shown.append(name)
-        if shown:
-            self.reset_view()  # the one render of the new clouds
-        return shown
+            if ply.is_file():
+                jobs.append(_ViewJob(f"view_{int(v['index']):03d}", ply,
+                                     float(v.get("angle_deg", 0.0)),
+                                     calib.turntable_axis_point, calib.turntable_axis_direction))
+        total = sum(_ply_vertex_count(j.path) for j in jobs)
+        every = max(1, int(np.ceil(total / max(int(budget), 1))))
+        for j in jobs:
+            j.every = every
+        names = [j.name for j in jobs]
+        for name in [n for n, k in self._kinds.items() if k == "cloud" and n.startswith("view_")
+                     and n not in names]:
+            self.remove(name, render=False)
+        self._generation += 1
+        if self._loader is not None:
+            self._loader.requestInterruption()
+        self._pending = list(names)
+        self._expected = list(names)
+        self._first_cloud = not any(n.startswith("view_") for n in self._data)
+        if block or not jobs:
+            for j in jobs:
+                self._view_loaded(self._generation, *_load_view(j))
+            if not jobs:
+                self.clouds_shown.emit([])
+            return names
+        loader = _ViewLoader(jobs, self._generation, self)
+        loader.loaded.connect(self._view_loaded)
+        loader.finished.connect(loader.deleteLater)
+        self._loader = loader
+        loader.start()
+        return names
+
+    def _view_loaded(self, generation: int, name: str, pts: np.ndarray, scalars: dict) -> None:
+        if generation != self._generation:
+            return  # a newer show_session replaced this one
+        self.show_cloud(name, pts, scalars, render=False)
+        if not self.show_clouds.isChecked():
+            self.plotter.renderer.actors[name].SetVisibility(False)
+        if name in self._pending:
+            self._pending.remove(name)
+        # One render per view: each uploads one view's points, so no single frame stalls
+        # the window as drawing all of them at once would (VBO upload plus the frame).
+        if not self._pending:
+            self._loader = None
+            if self._first_cloud:
+                self._auto_camera()
+            else:
+                self.plotter.render()
+            self.clouds_shown.emit(sorted(n for n in self._data if n.startswith("view_")))
+        elif self._first_cloud and len(self._pending) == len(self._expected) - 1:
+            self._auto_camera()  # frame the first view; the last one frames them all
+        else:
+            self.plotter.render()
+
+    @property
+    def is_loading(self) -> bool:
+        """True while view clouds are still being read for display."""
+        return bool(self._pending)
 
     def show_view_ply(self, name: str, path: str | os.PathLike, angle_deg: float = 0.0,
                       axis_point: np.ndarray | None = None,
                       axis_direction: np.ndarray | None = None, every: int = 1,
                       render: bool = True) -> int:
         """Show one view's PLY cloud, turned back by its turntable angle; returns the count."""
-        from fringescan.processing.session import read_ply
-
-        ply = read_ply(Path(path))
-        pts = np.stack([ply["x"], ply["y"], ply["z"]], axis=1).astype(np.float64)[::every]
-        if axis_point is not None and axis_direction is not None:
-            pts = cloud_in_object_frame(pts, angle_deg, axis_point, axis_direction)
-        skip = {"x", "y", "z", "nx", "ny", "nz", "row", "col", "red", "green", "blue"}
-        scalars = {k: v[::every] for k, v in ply.items() if k not in skip}
+        _, pts, scalars = _load_view(_ViewJob(name, Path(path), angle_deg, axis_point,
+                                              axis_direction, every))
         self.show_cloud(name, pts, scalars, render=render)
         return len(pts)
 
+    def show_model(self, session_path: str | os.PathLike, name: str = "model") -> bool:
+        """Show a session's stitched, textured mesh (``model/textured/mesh.obj``).
+
+        The OBJ (UVs) and its PNG atlas are read on a worker thread; the view
+        clouds are hidden (the "view clouds" box shows them again) and
+        :attr:`model_shown` fires once the mesh is drawn. Returns False when
+        the session has no textured mesh yet.
+        """
+        from fringescan.processing.model import model_paths
+
+        obj = model_paths(session_path)["textured"]
+        if not obj.is_file():
+            return False
+        loader = _MeshLoader(obj, self)
+        loader.loaded.connect(lambda mesh, image: self._model_loaded(name, mesh, image))
+        loader.finished.connect(loader.deleteLater)
+        self._mesh_loader = loader
+        loader.start()
+        return True
+
+    def _model_loaded(self, name: str, arrays: dict, image: Any) -> None:
+        import pyvista as pv
+
+        self._mesh_loader = None
+        tri = np.asarray(arrays["triangles"], dtype=np.int64)
+        mesh = pv.PolyData(np.asarray(arrays["vertices"], dtype=np.float64),
+                           np.hstack([np.full((len(tri), 1), 3), tri]).ravel())
+        mesh.active_texture_coordinates = np.asarray(arrays["uvs"], dtype=np.float32)
+        self.show_clouds.blockSignals(True)
+        self.show_clouds.setChecked(False)
+        self.show_clouds.blockSignals(False)
+        self._set_clouds_visible(False, render=False)
+        self.show_mesh(mesh, name=name, texture=image, render=False)
+        self._auto_camera()
+        self.model_shown.emit(name)
+
+    def _auto_camera(self) -> None:
+        """Fit the view to new content, unless a saved camera was restored (a project)."""
+        if self._camera_set:
+            self.plotter.render()
+        else:
+            self.reset_view()
+
     def show_mesh(self, mesh: Any, name: str = "mesh", scalars: str | None = None,
-                  texture: Any = None, cmap: str = "viridis", unit: str = "mm") -> None:
+                  texture: Any = None, cmap: str = "viridis", unit: str = "mm",
+                  render: bool = True) -> None:
         """Show a ``pyvista.PolyData`` mesh: textured, colour-mapped or plain (replaces ``name``).
 
         Parameters
@@ -289,10 +471,9 @@ class Viewport(QWidget):
                                      else np.asarray(texture))
         self._data[name] = mesh
         self._kinds[name] = "mesh"
-        self._mesh_style = getattr(self, "_mesh_style", {})
         self._mesh_style[name] = {"scalars": scalars, "texture": texture, "cmap": cmap,
                                   "unit": unit}
-        self._draw(name)
+        self._draw(name, render=render)
 
     add_mesh = show_mesh
 
@@ -319,7 +500,7 @@ class Viewport(QWidget):
                                                        if k == "cloud")))
             else:
                 kw.update(color=_view_colour(name), show_scalar_bar=False)
-            p.add_mesh(data, **kw)
+            self._add_quietly(data, kw)
         else:
             st = self._mesh_style[name]
             kw = {"name": name, "reset_camera": False, "pickable": True,
@@ -332,14 +513,23 @@ class Viewport(QWidget):
                                            "vertical": True})
             else:
                 kw["color"] = "#d8c8a8"
-            p.add_mesh(data, **kw)
+            self._add_quietly(data, kw)
         if render:
             p.render()
+
+    def _add_quietly(self, data: Any, kw: dict) -> None:
+        """``add_mesh`` without the render pyvista makes when it adds a scalar bar."""
+        p = self.plotter
+        p.suppress_rendering = True
+        try:
+            p.add_mesh(data, **kw)
+        finally:
+            p.suppress_rendering = False
 
     def _restyle(self) -> None:
         if self.plotter is None:
             return
-        for title in list(self.plotter.scalar_bars):
+        for title in list(self.plotter.scalar_bars.keys()):
             self.plotter.remove_scalar_bar(title, render=False)
         for name in list(self._data):
             if self._kinds[name] == "cloud":
@@ -372,7 +562,9 @@ class Viewport(QWidget):
     def reset_view(self) -> None:
         """Show everything from the camera's side."""
         self.set_standard_view("camera", render=False)
-        self.plotter.reset_camera(render=False)
+        # VTK's own reset: pyvista's reset_camera renders even with render=False
+        self.plotter.renderer.ResetCamera()
+        self.plotter.renderer.ResetCameraClippingRange()
         self.plotter.render()
 
     def camera_state(self) -> list[list[float]] | None:
@@ -386,6 +578,7 @@ class Viewport(QWidget):
         if state:
             p = self.ensure_interactor()
             p.camera_position = [tuple(v) for v in state]
+            self._camera_set = True
             p.render()
 
     def screenshot(self, path: str | os.PathLike) -> Path:
@@ -437,3 +630,82 @@ def _view_colour(name: str) -> str:
                "#e377c2", "#7f7f7f", "#bcbd22", "#17becf", "#393b79", "#637939"]
     digits = "".join(ch for ch in name if ch.isdigit())
     return palette[int(digits or 0) % len(palette)]
+
+
+# ------------------------------------------------------------ loading off the GUI thread
+@dataclass
+class _ViewJob:
+    name: str
+    path: Path
+    angle_deg: float = 0.0
+    axis_point: Any = None
+    axis_direction: Any = None
+    every: int = 1
+
+
+def _ply_vertex_count(path: str | os.PathLike) -> int:
+    """The vertex count in a PLY header (reads only the header)."""
+    with open(path, "rb") as f:
+        head = f.read(4096)
+    for line in head.split(b"\n"):
+        parts = line.split()
+        if parts[:2] == [b"element", b"vertex"]:
+            return int(parts[2])
+        if line.strip() == b"end_header":
+            break
+    return 0
+
+
+def _load_view(job: _ViewJob) -> tuple[str, np.ndarray, dict]:
+    """Read, thin and place one view's cloud: ``(name, points (M, 3) mm, scalars)``."""
+    from fringescan.processing.session import read_ply
+
+    ply = read_ply(job.path)
+    k = max(int(job.every), 1)
+    pts = np.stack([ply["x"][::k], ply["y"][::k], ply["z"][::k]], axis=1).astype(np.float64)
+    if job.axis_point is not None and job.axis_direction is not None:
+        pts = cloud_in_object_frame(pts, job.angle_deg, job.axis_point, job.axis_direction)
+    skip = {"x", "y", "z", "nx", "ny", "nz", "row", "col", "red", "green", "blue"}
+    scalars = {key: val[::k] for key, val in ply.items() if key not in skip}
+    return job.name, pts, scalars
+
+
+class _ViewLoader(QThread):
+    """Reads the view clouds of a session for display; one signal per view."""
+
+    loaded = Signal(int, str, object, object)
+
+    def __init__(self, jobs: list[_ViewJob], generation: int, parent: Any = None) -> None:
+        super().__init__(parent)
+        self._jobs, self._generation = jobs, generation
+
+    def run(self) -> None:  # noqa: D102
+        for job in self._jobs:
+            if self.isInterruptionRequested():
+                return
+            self.loaded.emit(self._generation, *_load_view(job))
+
+
+class _MeshLoader(QThread):
+    """Reads a textured mesh (its NPZ arrays, else the OBJ) and its PNG atlas (RGB) for display."""
+
+    loaded = Signal(object, object)
+
+    def __init__(self, path: Path, parent: Any = None) -> None:
+        super().__init__(parent)
+        self._path = Path(path)
+
+    def run(self) -> None:  # noqa: D102
+        import cv2
+
+        npz = self._path.with_suffix(".npz")
+        if npz.is_file():  # plain arrays: np.load and cv2 leave the GIL to the window
+            with np.load(npz) as d:
+                arrays = {k: d[k] for k in ("vertices", "triangles", "uvs")}
+        else:
+            from fringescan.processing.model import read_textured_obj
+
+            arrays = read_textured_obj(self._path)
+        png = self._path.with_suffix(".png")
+        image = cv2.imread(os.fspath(png), cv2.IMREAD_COLOR)[:, :, ::-1].copy()
+        self.loaded.emit(arrays, image)

@@ -9,8 +9,9 @@ process). Everything lands in ``SESSION/model/``:
   diagnostics, loop closure (:func:`stitch_session`);
 - ``mesh.ply`` + ``mesh.json``: the watertight fused mesh with blended vertex
   colours and its properties (:func:`mesh_session`);
-- ``textured/mesh.obj`` + ``.mtl`` + ``.png``: a decimated copy with a
-  texture atlas, what the viewport shows (:func:`texture_session`);
+- ``textured/mesh.obj`` + ``.mtl`` + ``.png`` (+ ``.npz``, the same arrays
+  for fast loading): a decimated copy with a texture atlas, what the
+  viewport shows (:func:`texture_session`);
 - any export (:func:`export_session_mesh`) with its provenance sidecar.
 
 Lengths are mm, angles degrees where the name says ``_deg``.
@@ -27,8 +28,9 @@ import numpy as np
 
 from fringescan.processing.progress import Progress, SubProgress, check_cancelled, ensure_progress
 
-__all__ = ["MODEL_DIR", "TEXTURED_MESH", "export_session_mesh", "mesh_session", "model_paths",
-           "registration_document", "stitch_session", "texture_session"]
+__all__ = ["MODEL_DIR", "TEXTURED_MESH", "build_model", "export_session_mesh", "mesh_session",
+           "model_paths", "read_textured_obj", "registration_document", "stitch_session",
+           "texture_session"]
 
 MODEL_DIR = "model"
 TEXTURED_MESH = "textured/mesh.obj"
@@ -326,7 +328,7 @@ def texture_session(session_path: str | os.PathLike, *, triangles: int = 50000,
     Returns
     -------
     list of Path
-        The OBJ, MTL, PNG and provenance sidecar.
+        The OBJ, MTL, PNG, the NPZ of its arrays and the provenance sidecar.
 
     Raises
     ------
@@ -354,5 +356,81 @@ def texture_session(session_path: str | os.PathLike, *, triangles: int = 50000,
                         provenance=_provenance(session_path, {
                             "format": "obj", "texture_size_px": texture_size_px,
                             "triangles": triangles, "purpose": "viewing"}))
+    arrays = read_textured_obj(out)
+    npz = out.with_suffix(".npz")
+    tmp = npz.with_name(npz.stem + ".tmp.npz")
+    np.savez(tmp, **arrays)
+    os.replace(tmp, npz)
     progress.update(1.0, f"textured mesh: {len(mesh.triangles)} triangles")
-    return files
+    return [*files[:-1], npz, files[-1]]
+
+
+def read_textured_obj(path: str | os.PathLike) -> dict[str, np.ndarray]:
+    """The arrays of a textured OBJ as fringescan writes it (``f a/a/a`` corners).
+
+    Returns
+    -------
+    dict
+        ``vertices`` (V, 3) float32 mm, ``triangles`` (F, 3) int32 (0-based),
+        ``uvs`` (V, 2) float32 (OBJ convention, v up).
+
+    Notes
+    -----
+    :func:`texture_session` stores these beside the OBJ as ``mesh.npz``: the
+    viewport loads that on a thread without holding Python's GIL for long
+    (a VTK OBJ reader on a thread holds it for the whole read).
+
+    Examples
+    --------
+    >>> import tempfile, pathlib
+    >>> p = pathlib.Path(tempfile.mkdtemp()) / "t.obj"
+    >>> _ = p.write_text("\\n".join(["v 0 0 0", "v 1 0 0", "v 0 1 0", "vt 0 0", "vt 1 0",
+    ...                                "vt 0 1", "f 1/1/1 2/2/2 3/3/3"]))
+    >>> a = read_textured_obj(p)
+    >>> a["triangles"].tolist(), a["uvs"].shape
+    ([[0, 1, 2]], (3, 2))
+    """
+    lines = Path(path).read_text(encoding="utf-8").splitlines()
+    v = [ln[2:] for ln in lines if ln.startswith("v ")]
+    vt = [ln[3:] for ln in lines if ln.startswith("vt ")]
+    f = [ln[2:].replace("/", " ") for ln in lines if ln.startswith("f ")]
+    if not v or not f or len(vt) != len(v):
+        raise ValueError(f"{path}: not a textured OBJ with one UV per vertex")
+    faces = np.array(" ".join(f).split(), dtype=np.int64).reshape(len(f), 3, -1)[:, :, 0] - 1
+    return {"vertices": np.array(" ".join(v).split(), dtype=np.float32).reshape(-1, 3),
+            "triangles": faces.astype(np.int32),
+            "uvs": np.array(" ".join(vt).split(), dtype=np.float32).reshape(-1, 2)}
+
+
+def build_model(session_path: str | os.PathLike, *, stitch: dict | None = None,
+                mesh: dict | None = None, texture: dict | None = None,
+                progress: Progress | None = None) -> dict:
+    """Stitch, mesh and texture a processed session in one go (what the window's button does).
+
+    Parameters
+    ----------
+    session_path : path
+    stitch, mesh, texture : dict, optional
+        Keyword arguments of :func:`stitch_session`, :func:`mesh_session` and
+        :func:`texture_session`.
+    progress : Progress, optional
+        Registration 0-40 %, meshing 40-80 %, texture 80-100 %.
+
+    Returns
+    -------
+    dict
+        ``registration`` (as :func:`stitch_session`), ``mesh`` (properties),
+        ``textured`` (the OBJ path), ``rescan`` (views the registration flagged).
+    """
+    progress = ensure_progress(progress)
+    reg = stitch_session(session_path, progress=SubProgress(progress, 0.0, 0.4, "stitch: "),
+                         **(stitch or {}))
+    props = mesh_session(session_path, progress=SubProgress(progress, 0.4, 0.8, "mesh: "),
+                         **(mesh or {}))
+    files = texture_session(session_path, progress=SubProgress(progress, 0.8, 1.0, "texture: "),
+                            **(texture or {}))
+    rescan = [int(v) for v, d in zip(reg["views"], reg["diagnostics"], strict=True)
+              if d["rescan"]]
+    progress.update(1.0, f"model: {props['triangles']} triangles from {len(reg['views'])} views")
+    return {"registration": reg, "mesh": props, "textured": os.fspath(files[0]),
+            "rescan": rescan}

@@ -18,7 +18,9 @@ pytest.importorskip("pytestqt", reason="the GUI tests need pytest-qt (the test e
 
 import subprocess
 import sys
+import threading
 import time
+import traceback
 from pathlib import Path
 
 import numpy as np
@@ -31,7 +33,11 @@ SHOTS = Path(os.environ.get("FRINGESCAN_SCREENSHOTS",
 
 
 class StallMeter:
-    """Largest gap between ticks of a 10 ms QTimer: how long the event loop was blocked."""
+    """Largest gap between ticks of a 10 ms QTimer: how long the event loop was blocked.
+
+    A watchdog thread samples the GUI thread's stack while a gap is open, so
+    :attr:`where` names the code that blocked longest (printed with the figures).
+    """
 
     def __init__(self) -> None:
         self.timer = QTimer()
@@ -40,6 +46,9 @@ class StallMeter:
         self.last = None
         self.max_gap = 0.0
         self.ticks = 0
+        self.where = ""
+        self._running = False
+        self._gui_thread = threading.get_ident()
 
     def _tick(self) -> None:
         now = time.perf_counter()
@@ -48,12 +57,34 @@ class StallMeter:
         self.last = now
         self.ticks += 1
 
+    def _watch(self) -> None:
+        while self._running:
+            time.sleep(0.01)
+            last = self.last
+            gap = time.perf_counter() - last if last is not None else 0.0
+            if gap > max(self.max_gap, 0.05):
+                frame = sys._current_frames().get(self._gui_thread)
+                if frame is not None:
+                    ours = [f for f in traceback.extract_stack(frame)
+                            if "fringescan" in f.filename or "/app/" in f.filename]
+                    inner = traceback.extract_stack(frame)[-1]
+                    self.where = " <- ".join(
+                        f"{Path(f.filename).name}:{f.lineno} {f.name}"
+                        for f in [inner, *ours[::-1][:3]])
+
     def start(self) -> None:
         self.last = time.perf_counter()
         self.timer.start()
+        self._running = True
+        threading.Thread(target=self._watch, daemon=True).start()
 
     def stop(self) -> None:
         self.timer.stop()
+        self._running = False
+
+    def report(self) -> str:
+        """The longest stall in ms and where the GUI thread was then."""
+        return f"{1000 * self.max_gap:.0f} ms" + (f" (in {self.where})" if self.where else "")
 
 
 @pytest.fixture
@@ -69,6 +100,7 @@ def _window(qtbot, settings):
     w.show()
     qtbot.waitExposed(w)
     qtbot.waitUntil(lambda: w.viewport.plotter is not None, timeout=15000)
+    qtbot.waitUntil(lambda: w.viewport.warmed, timeout=15000)
     return w
 
 
@@ -81,7 +113,7 @@ def window(qtbot, settings):
 
 def test_launch_to_window_time():
     t0 = time.perf_counter()
-    proc = subprocess.Popen([sys.executable, "-m", "fringescan.app.gui", "--exit-when-shown"],
+    proc = subprocess.Popen([sys.executable, "-m", "fringescan.app", "--exit-when-shown"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     line = proc.stdout.readline()
     shown = time.perf_counter() - t0
@@ -107,26 +139,34 @@ def test_window_starts_without_open3d_or_vtk():
     assert out.stdout.strip().splitlines()[-1] == "[]"
 
 
+N_VIEWS = 12  # the thesis's sculpture protocol: a view every 30 degrees
+
+
 @pytest.mark.slow
-def test_capture_process_view_export_save_reopen(window, qtbot, tmp_path, settings):
+def test_turntable_session_to_textured_mesh_export_and_reopen(window, qtbot, tmp_path,
+                                                               settings):
+    """A user's session: 12 views x 30 deg of the bunny on the virtual rig, captured,
+    processed with the default graph, stitched and meshed from the session panel, the
+    textured mesh seen in the viewport, exported, the project saved and reopened."""
     w = window
     panel = w.session_panel
     session = tmp_path / "bunny"
-    panel.set_settings(panel.settings().__class__(object="bunny", protocol="demo", views=2,
-                                                  step_deg=90.0))
+    panel.set_settings(panel.settings().__class__(object="bunny", protocol="demo",
+                                                  views=N_VIEWS, step_deg=30.0))
     assert panel.rate.text() == "256 gray levels: 47 fps, 2.11 ms per frame (Table 4.1)"
     panel.folder.setText(str(session))
     meter = StallMeter()
     meter.start()
-    with qtbot.waitSignal(panel.capture_finished, timeout=60000):
+    with qtbot.waitSignal(panel.capture_finished, timeout=240000):
         panel.capture_button.click()
     meter.stop()
     qtbot.waitUntil(lambda: not panel.is_busy, timeout=5000)
-    print(f"\nlongest event-loop stall during a 2-view capture: {1000 * meter.max_gap:.0f} ms "
-          f"({meter.ticks} ticks of 10 ms)")
-    assert panel.ring.states == {0: "captured", 1: "captured"}
+    print(f"\nlongest event-loop stall during a {N_VIEWS}-view capture: "
+          f"{meter.report()} ({meter.ticks} ticks of 10 ms)")
+    assert panel.ring.states == dict.fromkeys(range(N_VIEWS), "captured")
     # the raw frame and its histogram: 10 ms exposure leaves the 14-bit camera unsaturated
     w.tabs.setCurrentIndex(1)
+    panel.select_view(0)
     w.images.kind.setCurrentText("raw frame")
     w.images.frame.setValue(0)  # the white frame
     assert w.images.current is not None and w.images.current.shape == (1024, 1280)
@@ -138,17 +178,25 @@ def test_capture_process_view_export_save_reopen(window, qtbot, tmp_path, settin
 
     meter = StallMeter()
     meter.start()
-    with qtbot.waitSignal(panel.process_finished, timeout=90000):
+    with qtbot.waitSignal(panel.process_finished, timeout=300000):
         panel.process_button.click()
+    with qtbot.waitSignal(w.viewport.clouds_shown, timeout=60000):
+        pass
     meter.stop()
     qtbot.waitUntil(lambda: not panel.is_busy, timeout=5000)
-    print(f"longest event-loop stall while processing 2 views (worker process, clouds shown "
-          f"at the end): {1000 * meter.max_gap:.0f} ms")
-    assert panel.ring.states == {0: "processed", 1: "processed"}
-    assert w.viewport.actor_names() == ["view_000", "view_001"]
-    assert {"view_000", "view_001"} <= set(w.viewport.plotter.renderer.actors)
+    print(f"longest event-loop stall while processing {N_VIEWS} views and drawing their "
+          f"clouds: {meter.report()}")
+    assert panel.ring.states == dict.fromkeys(range(N_VIEWS), "processed")
+    names = [f"view_{i:03d}" for i in range(N_VIEWS)]
+    assert w.viewport.actor_names() == names
+    assert set(names) <= set(w.viewport.plotter.renderer.actors)
+    # at most the display budget is drawn, every view thinned alike
+    from fringescan.app.viewport import DISPLAY_BUDGET
+
+    shown = sum(w.viewport.dataset(n).n_points for n in names)
+    assert 0.5 * DISPLAY_BUDGET < shown <= DISPLAY_BUDGET
     cloud = w.viewport.dataset("view_000")
-    assert cloud.n_points > 10000 and "intensity" in cloud.array_names
+    assert cloud.n_points > 5000 and "intensity" in cloud.array_names
     # the clouds sit around the turntable axis (object frame of view 0): within the bunny's
     # extent of it, which is well under 300 mm on this rig
     c = np.array([0.0, 0.0, 1100.0])
@@ -197,7 +245,7 @@ def test_capture_process_view_export_save_reopen(window, qtbot, tmp_path, settin
         w.editor.run_button.click()
     meter.stop()
     print(f"longest event-loop stall during a graph run in the editor (worker thread): "
-          f"{1000 * meter.max_gap:.0f} ms")
+          f"{meter.report()}")
     qtbot.waitUntil(lambda: not w.editor.is_running, timeout=5000)
     assert all(w.editor.node_state(n)[0] == "done" for n in w.editor.graph.node_ids)
     assert "graph_result" in w.viewport.actor_names()
@@ -210,27 +258,139 @@ def test_capture_process_view_export_save_reopen(window, qtbot, tmp_path, settin
     w.screenshot(SHOTS / "window_graph.png")
     w.viewport.remove("graph_result")
 
-    # export what is shown
+    # stitch + mesh from the panel: the textured mesh in the viewport
+    w.tabs.setCurrentIndex(0)
+    meter = StallMeter()
+    meter.start()
+    with qtbot.waitSignal(panel.model_finished, timeout=400000) as blocker:
+        panel.model_button.click()
+    with qtbot.waitSignal(w.viewport.model_shown, timeout=60000):
+        pass
+    meter.stop()
+    qtbot.waitUntil(lambda: not panel.is_busy, timeout=5000)
+    print(f"longest event-loop stall during stitch + mesh + texture of {N_VIEWS} views and "
+          f"drawing the textured mesh: {meter.report()}")
+    result = blocker.args[0]
+    reg = result["registration"]
+    assert reg["views"] == list(range(N_VIEWS)) and result["rescan"] == []
+    assert all(d["merged"] for d in reg["diagnostics"])
+    assert result["mesh"]["watertight"]
+    print(f"model: {result['mesh']['triangles']} triangles; loop closure "
+          f"{reg['loop_closure_deg']:.4f} deg / {reg['loop_closure_mm']:.4f} mm")
+    actor = w.viewport.plotter.renderer.actors["model"]
+    assert actor.texture is not None and actor.GetVisibility()
+    assert not w.viewport.plotter.renderer.actors["view_000"].GetVisibility()
+    model = w.viewport.dataset("model")
+    assert model.n_cells <= 50000 and model.active_texture_coordinates is not None
+    _check_model_against_the_rig(model, w.viewport._mesh_style["model"]["texture"], session)
+    w.viewport.set_standard_view("isometric")
+    w.viewport.reset_view()
+    w.viewport.screenshot(SHOTS / "viewport_model.png")
+    # a vertical cut through the middle of the model: it crosses the closed surface, so the
+    # section chains into at least one closed profile no wider than the model itself
+    lo, hi = np.asarray(model.bounds).reshape(3, 2).T
+    mid = 0.5 * (lo[0] + hi[0])
+    tool = w.section_tool
+    tool.set_enabled(True)
+    tool.set_plane("x", float(mid))
+    qtbot.waitUntil(lambda: tool.section() is not None and tool.section().length_mm() > 0,
+                    timeout=10000)
+    sec = tool.sections()["model"]
+    pts = np.asarray(sec.points).reshape(-1, 3)
+    assert np.allclose(pts[:, 0], mid, atol=1e-6)
+    assert np.all(pts[:, 1:] >= lo[1:] - 1e-6) and np.all(pts[:, 1:] <= hi[1:] + 1e-6)
+    assert "section" in w.viewport.plotter.renderer.actors
+    assert "section" not in w.viewport.actor_names()
+    w.viewport.set_standard_view("side")
+    w.screenshot(SHOTS / "window_model.png")
+    tool.set_enabled(False)
+
+    # export the mesh as a user would: STL for CAD, OBJ with its texture
+    for name, texture in (("bunny.stl", 0), ("bunny.obj", 1024)):
+        with qtbot.waitSignal(panel.export_finished, timeout=120000) as blocker:
+            assert panel.export_mesh(tmp_path / name, texture_px=texture)
+        qtbot.waitUntil(lambda: not panel.is_busy, timeout=5000)
+        assert blocker.args[0][0] == str(tmp_path / name)
+    import trimesh
+
+    stl = trimesh.load(tmp_path / "bunny.stl")  # float32 coordinates: a few vertices merge
+    assert len(stl.faces) == result["mesh"]["triangles"]
+    assert abs(stl.area - result["mesh"]["area_mm2"]) < 1e-4 * result["mesh"]["area_mm2"]
+    assert (tmp_path / "bunny.png").is_file() and (tmp_path / "bunny.obj.json").is_file()
     out = w.viewport.export("view_000", tmp_path / "view_000.ply")
     import pyvista as pv
 
     assert pv.read(out).n_points == cloud.n_points
 
     # save the project, reopen it in a new window, find the same state
-    w.tabs.setCurrentIndex(0)
     proj = w.save_project(tmp_path / "p.fsproj")
     before = w.project().to_dict()
     assert settings.value("recent_projects")[0] == str(proj.resolve())
     w.close()
     w2 = _window(qtbot, settings)
     try:
-        w2.open_project(proj)
+        with qtbot.waitSignal(w2.viewport.model_shown, timeout=60000):
+            w2.open_project(proj)
+        qtbot.waitUntil(lambda: not w2.viewport.is_loading, timeout=60000)
         assert w2.project().to_dict() == before
-        assert w2.viewport.actor_names() == ["view_000", "view_001"]
-        assert w2.session_panel.ring.states == {0: "processed", 1: "processed"}
+        assert w2.viewport.actor_names() == sorted([*names, "model"])
+        assert w2.session_panel.ring.states == dict.fromkeys(range(N_VIEWS), "processed")
         assert w2.recent.paths()[0] == str(proj.resolve())
     finally:
         w2.close()
+
+
+def _check_model_against_the_rig(model, texture_image, session):
+    """The textured viewing mesh against the virtual rig's ground truth, and its texture.
+
+    Geometry: the rig's true surface seen from view 0 (camera frame = the model's object
+    frame), every 8th pixel, must lie within 1 mm of the mesh for 99 % of the points, the
+    bound the core's fused-mesh test derives (Poisson cell 0.73 mm). Decimating 330k to
+    50k triangles lengthens the edges about sqrt(6.6) = 2.6 times, to about 2 mm; a flat
+    triangle of edge h departs from a surface of radius r by h^2 / (8 r), 0.1 mm at the
+    bunny's 5 mm ears, well inside that bound.
+    Texture: the atlas sampled at each vertex's UV (OBJ convention, v up: row
+    (1 - v) H) must give the colour the full mesh carries at that place (its nearest
+    vertex, 0.7 mm away at most): the fringe background varies over a few mm, so the
+    median difference stays under 2 % of full scale, while a flipped or shifted atlas
+    reads another part of the surface.
+    """
+    import open3d as o3d
+    from scipy.spatial import cKDTree
+
+    from fringescan.devices.virtual import RigConfig, VirtualRig
+    from fringescan.processing.session import Session
+
+    dev = Session.open(session).manifest["device"]
+    rig = VirtualRig(dev["object"], RigConfig.from_dict(dev["config"]))
+    rig.set_turntable(0.0)
+    gt = rig.ground_truth()
+    seen = gt.points[::8, ::8][gt.mask[::8, ::8]]
+    faces = np.asarray(model.faces).reshape(-1, 4)[:, 1:]
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(np.asarray(model.points, dtype=np.float32)),
+                        o3d.core.Tensor(faces.astype(np.uint32)))
+    d = scene.compute_distance(o3d.core.Tensor(seen.astype(np.float32))).numpy()
+    print(f"textured model vs the rig's surface: {np.mean(d < 1.0):.4f} within 1 mm, "
+          f"median {np.median(d):.3f} mm")
+    assert np.mean(d < 1.0) >= 0.99
+
+    full = o3d.io.read_triangle_mesh(str(session / "model" / "mesh.ply"))
+    fv, fc = np.asarray(full.vertices), np.asarray(full.vertex_colors)
+    uv = np.asarray(model.active_texture_coordinates)
+    img = np.asarray(texture_image.to_array() if hasattr(texture_image, "to_array")
+                     else texture_image)
+    h, wd = img.shape[:2]
+    cols = np.clip((uv[:, 0] * wd).astype(int), 0, wd - 1)
+    rows = np.clip(((1.0 - uv[:, 1]) * h).astype(int), 0, h - 1)
+    sampled = img[rows, cols, 0] / 255.0
+    _, j = cKDTree(fv).query(np.asarray(model.points))
+    diff = np.abs(sampled - fc[j, 0])
+    flipped = np.abs(img[np.clip((uv[:, 1] * h).astype(int), 0, h - 1), cols, 0] / 255.0
+                     - fc[j, 0])
+    print(f"texture vs vertex colours: median |diff| {np.median(diff):.4f} "
+          f"(v flipped: {np.median(flipped):.4f})")
+    assert np.median(diff) < 0.02
 
 
 def test_rescan_reproduces_the_view_and_cancel_keeps_frames(window, qtbot, tmp_path):
