@@ -25,8 +25,10 @@ def cmd_gui(args: argparse.Namespace) -> int:
 def add_commands(subparsers: Any) -> None:
     """Add ``gui`` to the ``fringescan`` command line (``subparsers`` of its parser)."""
     g = subparsers.add_parser("gui", help="open the desktop application",
-                              description="Open the fringescan window: capture on the virtual "
-                                          "rig, process, view clouds and meshes, edit graphs.")
+                              description="Open the fringescan window: live preview, capture "
+                                          "on the virtual rig, process, stitch and mesh, view "
+                                          "clouds and the textured mesh with a cutting plane, "
+                                          "export (STL, PLY, OBJ, GLB, STEP), edit graphs.")
     g.add_argument("project", nargs="?", default=None,
                    help="project file (.fsproj) or session folder to open")
     g.add_argument("--exit-when-shown", action="store_true",

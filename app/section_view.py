@@ -48,7 +48,7 @@ NORMALS = ("x", "y", "z", "view direction")
 _AXES = {"x": np.array([1.0, 0, 0]), "y": np.array([0.0, 1, 0]), "z": np.array([0.0, 0, 1])}
 _SLIDER_STEPS = 1000
 _DEBOUNCE_MS = 50
-_POLL_MS = 500  # how often the tool checks whether the viewport shows something else
+_SCENE_MS = 100  # after the viewport's content changes, recompute once it is quiet this long
 _MAX_PLOT_POINTS = 50_000  # cloud points drawn in the 2D profile (evenly subsampled beyond)
 SECTION_COLOUR = "#e00000"
 
@@ -270,12 +270,13 @@ class SectionTool(QWidget):
         self._timer.setSingleShot(True)
         self._timer.setInterval(_DEBOUNCE_MS)
         self._timer.timeout.connect(self.update_section)
-        self._poll = QTimer(self)
-        self._poll.setInterval(_POLL_MS)
-        self._poll.timeout.connect(self._check_scene)
-        for signal in ("clouds_shown", "model_shown"):  # where the viewport has them
-            if hasattr(viewport, signal):
-                getattr(viewport, signal).connect(self._scene_signal)
+        # The viewport says when what it shows changes; a burst of changes (a session's
+        # views arriving one by one) gives one recomputation.
+        self._scene_timer = QTimer(self)
+        self._scene_timer.setSingleShot(True)
+        self._scene_timer.setInterval(_SCENE_MS)
+        self._scene_timer.timeout.connect(self._check_scene)
+        viewport.contents_changed.connect(self._scene_signal)
         self._set_range(self._compute_range(self.normal()), keep=False)
 
     # ----------------------------------------------------------------- public API
@@ -300,11 +301,10 @@ class SectionTool(QWidget):
         if on:
             self._scene_key = self._current_scene_key()
             self._set_range(self._compute_range(self.normal()), keep=True)
-            self._poll.start()
             self.update_section()
         else:
             self._timer.stop()
-            self._poll.stop()
+            self._scene_timer.stop()
             self._remove_actors(render=True)
             self.plot.set_profile([], np.zeros((0, 2)))
             self.readout.setText("section off")
@@ -365,9 +365,9 @@ class SectionTool(QWidget):
     def refresh(self) -> None:
         """Recompute after the viewport's content changed.
 
-        The tool also checks every 0.5 s while enabled (and on the viewport's
-        ``clouds_shown`` / ``model_shown`` signals) and refreshes when the shown
-        datasets, their sizes or visibility changed.
+        The tool also does this by itself while enabled, 0.1 s after the
+        viewport's ``contents_changed`` (when the shown datasets, their sizes or
+        visibility changed).
         """
         self._scene_key = self._current_scene_key()
         self._set_range(self._compute_range(self.normal()), keep=True)
@@ -521,7 +521,8 @@ class SectionTool(QWidget):
         self._schedule()
 
     def _scene_signal(self, *_: Any) -> None:
-        self._check_scene()
+        if self.is_enabled():
+            self._scene_timer.start()
 
     def _check_scene(self) -> None:
         if self.is_enabled() and self._current_scene_key() != self._scene_key:

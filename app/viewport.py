@@ -117,11 +117,19 @@ class Viewport(QWidget):
     -------
     picked(object, str)
         The picked point (3,) in mm and a line describing it.
+    clouds_shown(object)
+        A session's view clouds are all drawn (their names).
+    model_shown(str)
+        A session's textured model is drawn (its name).
+    contents_changed()
+        A cloud or mesh was added, replaced or removed, or the clouds were
+        shown or hidden (what a cutting plane must recompute on).
     """
 
     picked = Signal(object, str)
     clouds_shown = Signal(object)
     model_shown = Signal(str)
+    contents_changed = Signal()
 
     def __init__(self, parent: QWidget | None = None) -> None:
         super().__init__(parent)
@@ -134,6 +142,7 @@ class Viewport(QWidget):
         self._first_cloud = True
         self._camera_set = False
         self._mesh_style: dict[str, dict] = {}
+        self._cloud_bar: str | None = None  # title of the clouds' scale bar
         self.warmed = False  # the first frames (shader compilation) are drawn
         self._warm_tries = 0
         self._data: dict[str, Any] = {}  # name -> pyvista dataset shown
@@ -248,13 +257,6 @@ class Viewport(QWidget):
             self.plotter.close()
             self.plotter = None
 
-    def showEvent(self, event: Any) -> None:  # noqa: D102
-        super().showEvent(event)
-        # The first frame after the view is shown again (a tab switch) re-creates the
-        # render buffers; draw it now, on the user's click, not when new data arrives.
-        if self.plotter is not None:
-            QTimer.singleShot(0, lambda: self.plotter is not None and self.plotter.render())
-
     def closeEvent(self, event: Any) -> None:  # noqa: D102
         self.close_interactor()
         super().closeEvent(event)
@@ -280,6 +282,7 @@ class Viewport(QWidget):
             self.plotter.remove_actor(name, render=False)
             if render:
                 self.plotter.render()
+        self.contents_changed.emit()
 
     def _set_clouds_visible(self, visible: bool, render: bool = True) -> None:
         if self.plotter is None:
@@ -287,12 +290,11 @@ class Viewport(QWidget):
         for name, kind in self._kinds.items():
             if kind == "cloud" and name in self.plotter.renderer.actors:
                 self.plotter.renderer.actors[name].SetVisibility(bool(visible))
-        for title in list(self.plotter.scalar_bars.keys()):  # the clouds' colour scale
-            if not any(self._mesh_style.get(n, {}).get("scalars") and title.startswith(
-                    self._mesh_style[n]["scalars"]) for n in self._mesh_style):
-                self.plotter.scalar_bars[title].SetVisibility(bool(visible))
+        if self._cloud_bar in self.plotter.scalar_bars.keys():
+            self.plotter.scalar_bars[self._cloud_bar].SetVisibility(bool(visible))
         if render:
             self.plotter.render()
+        self.contents_changed.emit()
 
     def show_cloud(self, name: str, points: np.ndarray,
                    scalars: Mapping[str, np.ndarray] | None = None, render: bool = True) -> None:
@@ -399,19 +401,19 @@ class Viewport(QWidget):
         return len(pts)
 
     def show_model(self, session_path: str | os.PathLike, name: str = "model") -> bool:
-        """Show a session's stitched, textured mesh (``model/textured/mesh.obj``).
+        """Show a session's stitched, textured mesh (``model/textured/``).
 
-        The OBJ (UVs) and its PNG atlas are read on a worker thread; the view
-        clouds are hidden (the "view clouds" box shows them again) and
-        :attr:`model_shown` fires once the mesh is drawn. Returns False when
-        the session has no textured mesh yet.
+        Its arrays (``mesh.npz``, the same as ``mesh.obj``) and PNG atlas are
+        read on a worker thread; the view clouds are hidden (the "view clouds"
+        box shows them again) and :attr:`model_shown` fires once the mesh is
+        drawn. Returns False when the session has no textured mesh yet.
         """
         from fringescan.processing.model import model_paths
 
-        obj = model_paths(session_path)["textured"]
-        if not obj.is_file():
+        npz = model_paths(session_path)["textured"].with_suffix(".npz")
+        if not npz.is_file():
             return False
-        loader = _MeshLoader(obj, self)
+        loader = _MeshLoader(npz, self)
         loader.loaded.connect(lambda mesh, image: self._model_loaded(name, mesh, image))
         loader.finished.connect(loader.deleteLater)
         self._mesh_loader = loader
@@ -492,8 +494,9 @@ class Viewport(QWidget):
                                   "reset_camera": False, "pickable": True, "render": False}
             if key != "solid" and key in data.array_names:
                 unit = SCALAR_UNITS.get(key, "")
+                self._cloud_bar = f"{key} ({unit})" if unit else key
                 kw.update(scalars=key, cmap="gray" if key == "intensity" else "viridis",
-                          scalar_bar_args={"title": f"{key} ({unit})" if unit else key,
+                          scalar_bar_args={"title": self._cloud_bar,
                                            "vertical": True, "position_x": 0.88,
                                            "position_y": 0.1, "fmt": "%.5g"},
                           show_scalar_bar=(name == min(n for n, k in self._kinds.items()
@@ -516,6 +519,7 @@ class Viewport(QWidget):
             self._add_quietly(data, kw)
         if render:
             p.render()
+        self.contents_changed.emit()
 
     def _add_quietly(self, data: Any, kw: dict) -> None:
         """``add_mesh`` without the render pyvista makes when it adds a scalar bar."""
@@ -687,7 +691,11 @@ class _ViewLoader(QThread):
 
 
 class _MeshLoader(QThread):
-    """Reads a textured mesh (its NPZ arrays, else the OBJ) and its PNG atlas (RGB) for display."""
+    """Reads a textured mesh (the NPZ arrays of ``texture_session``) and its PNG atlas (RGB).
+
+    ``np.load`` and ``cv2.imread`` spend their time outside Python, so the
+    window keeps the GIL (a VTK OBJ reader on a thread holds it for the whole read).
+    """
 
     loaded = Signal(object, object)
 
@@ -698,14 +706,8 @@ class _MeshLoader(QThread):
     def run(self) -> None:  # noqa: D102
         import cv2
 
-        npz = self._path.with_suffix(".npz")
-        if npz.is_file():  # plain arrays: np.load and cv2 leave the GIL to the window
-            with np.load(npz) as d:
-                arrays = {k: d[k] for k in ("vertices", "triangles", "uvs")}
-        else:
-            from fringescan.processing.model import read_textured_obj
-
-            arrays = read_textured_obj(self._path)
+        with np.load(self._path) as d:
+            arrays = {k: d[k] for k in ("vertices", "triangles", "uvs")}
         png = self._path.with_suffix(".png")
         image = cv2.imread(os.fspath(png), cv2.IMREAD_COLOR)[:, :, ::-1].copy()
         self.loaded.emit(arrays, image)

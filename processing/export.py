@@ -476,7 +476,7 @@ def read_step_properties(path: str | os.PathLike) -> dict:
 
 def export_mesh(path: str | os.PathLike, mesh: Mesh, fmt: str | None = None, *,
                 provenance: dict | None = None, texture: bool = False,
-                texture_size_px: int = 2048) -> list[Path]:
+                texture_size_px: int = 2048, atlas: TexturedMesh | None = None) -> list[Path]:
     """Write ``mesh`` as STL, PLY, OBJ (+MTL), GLB or STEP, plus its provenance sidecar.
 
     Parameters
@@ -498,6 +498,9 @@ def export_mesh(path: str | os.PathLike, mesh: Mesh, fmt: str | None = None, *,
         ``baseColorTexture``. Default False: vertex colours as before.
     texture_size_px : int
         Side of the square texture, pixels.
+    atlas : TexturedMesh, optional
+        With ``texture=True``: the atlas of ``mesh`` already computed
+        (:func:`~fringescan.processing.meshing.texture_atlas`), written as it is.
 
     Returns
     -------
@@ -534,7 +537,7 @@ def export_mesh(path: str | os.PathLike, mesh: Mesh, fmt: str | None = None, *,
     _check_target(path)
     written = [path]
     if texture:
-        tmesh = texture_atlas(mesh, size_px=texture_size_px)
+        tmesh = atlas if atlas is not None else texture_atlas(mesh, size_px=texture_size_px)
         if fmt == "glb":
             atomic_write_bytes(path, textured_glb_bytes(tmesh))
         else:

@@ -9,9 +9,9 @@ process). Everything lands in ``SESSION/model/``:
   diagnostics, loop closure (:func:`stitch_session`);
 - ``mesh.ply`` + ``mesh.json``: the watertight fused mesh with blended vertex
   colours and its properties (:func:`mesh_session`);
-- ``textured/mesh.obj`` + ``.mtl`` + ``.png`` (+ ``.npz``, the same arrays
-  for fast loading): a decimated copy with a texture atlas, what the
-  viewport shows (:func:`texture_session`);
+- ``textured/mesh.obj`` + ``.mtl`` + ``.png`` (+ ``.npz``: vertices,
+  triangles and UVs as arrays, what the viewport loads): a decimated copy
+  with a texture atlas (:func:`texture_session`);
 - any export (:func:`export_session_mesh`) with its provenance sidecar.
 
 Lengths are mm, angles degrees where the name says ``_deg``.
@@ -29,8 +29,7 @@ import numpy as np
 from fringescan.processing.progress import Progress, SubProgress, check_cancelled, ensure_progress
 
 __all__ = ["MODEL_DIR", "TEXTURED_MESH", "build_model", "export_session_mesh", "mesh_session",
-           "model_paths", "read_textured_obj", "registration_document", "stitch_session",
-           "texture_session"]
+           "model_paths", "registration_document", "stitch_session", "texture_session"]
 
 MODEL_DIR = "model"
 TEXTURED_MESH = "textured/mesh.obj"
@@ -337,8 +336,11 @@ def texture_session(session_path: str | os.PathLike, *, triangles: int = 50000,
     ValueError
         A mesh without vertex colours.
     """
+    import io
+
     from fringescan.processing.export import export_mesh
-    from fringescan.processing.meshing import decimate_mesh
+    from fringescan.processing.meshing import decimate_mesh, texture_atlas
+    from fringescan.processing.session import atomic_write_bytes
 
     progress = ensure_progress(progress)
     mesh = _read_mesh(session_path)
@@ -350,56 +352,21 @@ def texture_session(session_path: str | os.PathLike, *, triangles: int = 50000,
         mesh = decimate_mesh(mesh, triangles)
     check_cancelled(progress)
     progress.update(0.4, f"texture atlas {texture_size_px} px")
+    atlas = texture_atlas(mesh, size_px=texture_size_px)
+    check_cancelled(progress)
     out = model_paths(session_path)["textured"]
     out.parent.mkdir(parents=True, exist_ok=True)
     files = export_mesh(out, mesh, "obj", texture=True, texture_size_px=texture_size_px,
-                        provenance=_provenance(session_path, {
+                        atlas=atlas, provenance=_provenance(session_path, {
                             "format": "obj", "texture_size_px": texture_size_px,
                             "triangles": triangles, "purpose": "viewing"}))
-    arrays = read_textured_obj(out)
+    buf = io.BytesIO()
+    np.savez(buf, vertices=atlas.vertices.astype(np.float32),
+             triangles=atlas.triangles.astype(np.int32), uvs=atlas.uvs.astype(np.float32))
     npz = out.with_suffix(".npz")
-    tmp = npz.with_name(npz.stem + ".tmp.npz")
-    np.savez(tmp, **arrays)
-    os.replace(tmp, npz)
+    atomic_write_bytes(npz, buf.getvalue())
     progress.update(1.0, f"textured mesh: {len(mesh.triangles)} triangles")
     return [*files[:-1], npz, files[-1]]
-
-
-def read_textured_obj(path: str | os.PathLike) -> dict[str, np.ndarray]:
-    """The arrays of a textured OBJ as fringescan writes it (``f a/a/a`` corners).
-
-    Returns
-    -------
-    dict
-        ``vertices`` (V, 3) float32 mm, ``triangles`` (F, 3) int32 (0-based),
-        ``uvs`` (V, 2) float32 (OBJ convention, v up).
-
-    Notes
-    -----
-    :func:`texture_session` stores these beside the OBJ as ``mesh.npz``: the
-    viewport loads that on a thread without holding Python's GIL for long
-    (a VTK OBJ reader on a thread holds it for the whole read).
-
-    Examples
-    --------
-    >>> import tempfile, pathlib
-    >>> p = pathlib.Path(tempfile.mkdtemp()) / "t.obj"
-    >>> _ = p.write_text("\\n".join(["v 0 0 0", "v 1 0 0", "v 0 1 0", "vt 0 0", "vt 1 0",
-    ...                                "vt 0 1", "f 1/1/1 2/2/2 3/3/3"]))
-    >>> a = read_textured_obj(p)
-    >>> a["triangles"].tolist(), a["uvs"].shape
-    ([[0, 1, 2]], (3, 2))
-    """
-    lines = Path(path).read_text(encoding="utf-8").splitlines()
-    v = [ln[2:] for ln in lines if ln.startswith("v ")]
-    vt = [ln[3:] for ln in lines if ln.startswith("vt ")]
-    f = [ln[2:].replace("/", " ") for ln in lines if ln.startswith("f ")]
-    if not v or not f or len(vt) != len(v):
-        raise ValueError(f"{path}: not a textured OBJ with one UV per vertex")
-    faces = np.array(" ".join(f).split(), dtype=np.int64).reshape(len(f), 3, -1)[:, :, 0] - 1
-    return {"vertices": np.array(" ".join(v).split(), dtype=np.float32).reshape(-1, 3),
-            "triangles": faces.astype(np.int32),
-            "uvs": np.array(" ".join(vt).split(), dtype=np.float32).reshape(-1, 2)}
 
 
 def build_model(session_path: str | os.PathLike, *, stitch: dict | None = None,

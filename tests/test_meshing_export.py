@@ -185,6 +185,12 @@ def test_cli_scan_process_stitch_mesh_export(tmp_path, capsys):
     lines = obj.read_text().splitlines()
     n_faces = sum(ln.startswith("f ") for ln in lines)
     assert 0 < n_faces <= 3000 and any(ln.startswith("vt ") for ln in lines)
+    # the arrays the viewport loads are those of the OBJ (one UV per vertex, same triangles)
+    with np.load(obj.with_suffix(".npz")) as d:
+        tri, uv = d["triangles"], d["uvs"]
+    assert len(tri) == n_faces and len(uv) == sum(ln.startswith("vt ") for ln in lines)
+    first = next(ln for ln in lines if ln.startswith("f "))
+    assert [int(c.split("/")[0]) - 1 for c in first.split()[1:]] == tri[0].tolist()
     back = read_step_properties(s / "model" / "mesh.step")
     assert back["solids"] == 1
     assert _cli(["export", str(s), "--format", "stl", "--output",

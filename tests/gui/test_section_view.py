@@ -202,14 +202,14 @@ def test_cloud_sphere_slab_section(scene, qtbot):
     m = tool.section().n_points
     assert abs(m - len(pts) * p) < 5 * np.sqrt(len(pts) * p * (1 - p))
 
-    # the tool follows the viewport (it checks every 0.5 s): a mesh shown next to the cloud
+    # the tool follows the viewport (its contents_changed signal): a mesh shown next to the cloud
     # joins the section, a hidden cloud leaves it
     sphere = _sphere_mesh()
     sphere.translate((150.0, 0, 0), inplace=True)
     vp.show_mesh(sphere, name="sphere")
     qtbot.waitUntil(lambda: set(tool.sections()) == {"view_000", "sphere"}, timeout=3000)
     assert tool.section().kind == "mixed" and tool.section().n_segments > 10
-    vp.plotter.renderer.actors["view_000"].SetVisibility(False)
+    vp.show_clouds.setChecked(False)  # the "view clouds" box of the viewport
     qtbot.waitUntil(lambda: set(tool.sections()) == {"sphere"}, timeout=3000)
     assert tool.section().kind == "mesh"
 
