@@ -246,9 +246,13 @@ class MainWindow(QMainWindow):
             ok &= np.asarray(cloud["valid"]).reshape(-1)
         if cloud.get("normals") is not None:  # as the PLY writer keeps them
             ok &= np.all(np.isfinite(np.asarray(cloud["normals"]).reshape(-1, 3)), axis=1)
-        scal = {k: np.asarray(cloud[k]).reshape(-1)[ok] for k in ("intensity", "modulation")
-                if cloud.get(k) is not None}
-        pts = pts[ok]
+        # drawn thinned like the session's clouds: a quarter of the display budget
+        from fringescan.app.viewport import DISPLAY_BUDGET
+
+        every = max(1, int(np.ceil(int(ok.sum()) / (DISPLAY_BUDGET // 4))))
+        scal = {k: np.asarray(cloud[k]).reshape(-1)[ok][::every]
+                for k in ("intensity", "modulation") if cloud.get(k) is not None}
+        pts = pts[ok][::every]
         session = self.images.session
         view = self.session_panel.selected_view()
         if session is not None and view is not None:
@@ -260,7 +264,8 @@ class MainWindow(QMainWindow):
                 pts = cloud_in_object_frame(pts, angle, cal.turntable_axis_point,
                                             cal.turntable_axis_direction)
         self.viewport.show_cloud("graph_result", pts, scal)
-        self.statusBar().showMessage(f"graph result: {len(pts)} points", 10000)
+        self.statusBar().showMessage(f"graph result: {int(ok.sum())} points"
+                                     + (f" (every {every}th shown)" if every > 1 else ""), 10000)
 
     def run_overrides(self) -> dict:
         """Run-only values for the graph editor: the open session and selected view for

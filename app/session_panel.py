@@ -697,6 +697,15 @@ class SessionPanel(QWidget):
         self.progress.setRange(0, 1000)
         self.status = QLabel("")
         self.status.setWordWrap(True)
+        # a fixed height: a new message repaints the label, never relays out the panel
+        self.status.setFixedHeight(3 * self.status.fontMetrics().lineSpacing() + 4)
+        self.status.setAlignment(Qt.AlignLeft | Qt.AlignTop)
+        self._latest_progress: tuple[float, str] | None = None
+        self.last_progress_message = ""
+        self._progress_timer = QTimer(self)
+        self._progress_timer.setSingleShot(True)
+        self._progress_timer.setInterval(200)
+        self._progress_timer.timeout.connect(self._show_progress)
 
         form = QFormLayout()
         form.addRow("device", self.device)
@@ -812,6 +821,7 @@ class SessionPanel(QWidget):
             self._say("busy: cancel the current work first", error=True)
             return False
         self._kind = kind
+        self.last_progress_message = ""
         w = ProcessWorker(kind, kwargs, self)
         w.progressed.connect(self._on_progress)
         w.view_event.connect(self._on_view_event)
@@ -926,8 +936,19 @@ class SessionPanel(QWidget):
             self.view_processed.emit(view, result)
 
     def _on_progress(self, fraction: float, message: str) -> None:
-        self.progress.setValue(int(round(fraction * 1000)))
-        self.status.setText(message)
+        # Shown at most every 0.2 s: each repaint is a flush to the X server, which
+        # waits on it while the worker keeps the cores busy.
+        self._latest_progress = (fraction, message)
+        self.last_progress_message = message
+        if not self._progress_timer.isActive():
+            self._progress_timer.start()
+
+    def _show_progress(self) -> None:
+        if self._latest_progress is not None:
+            fraction, message = self._latest_progress
+            self._latest_progress = None
+            self.progress.setValue(int(round(fraction * 1000)))
+            self.status.setText(message)
 
     def _on_done(self, result: Any) -> None:
         self.last_result = result
@@ -962,7 +983,7 @@ class SessionPanel(QWidget):
         if self._kind == "process":
             import re
 
-            m = re.search(r"view (\d+):", self.status.text())
+            m = re.search(r"view (\d+):", self.last_progress_message)
             if m and "cancelled" not in message:
                 self.ring.set_state(int(m.group(1)), "flagged", message)
         self._say(message, error=True)
@@ -983,6 +1004,10 @@ class SessionPanel(QWidget):
         self.busy_changed.emit(False)
 
     def _say(self, text: str, error: bool = False) -> None:
+        if self._latest_progress is not None:  # the bar catches up; the message is this one
+            self.progress.setValue(int(round(self._latest_progress[0] * 1000)))
+            self._latest_progress = None
+            self._progress_timer.stop()
         self.last_message = text
         self.status.setStyleSheet("color: #d04040" if error else "")
         self.status.setText(text)

@@ -143,6 +143,11 @@ class Viewport(QWidget):
         self._camera_set = False
         self._mesh_style: dict[str, dict] = {}
         self._cloud_bar: str | None = None  # title of the clouds' scale bar
+        self._arrivals: list[tuple[Any, tuple]] = []
+        self._drain_timer = QTimer(self)
+        self._drain_timer.setSingleShot(True)
+        self._drain_timer.setInterval(0)
+        self._drain_timer.timeout.connect(self._drain)
         self.warmed = False  # the first frames (shader compilation) are drawn
         self._warm_tries = 0
         self._data: dict[str, Any] = {}  # name -> pyvista dataset shown
@@ -253,6 +258,8 @@ class Viewport(QWidget):
             except RuntimeError:  # already deleted by Qt (deleteLater after it finished)
                 pass
         self._loader = self._mesh_loader = None
+        self._arrivals.clear()
+        self._drain_timer.stop()
         if self.plotter is not None:
             self.plotter.close()
             self.plotter = None
@@ -270,6 +277,7 @@ class Viewport(QWidget):
         """Remove every cloud and mesh (and forget a restored camera)."""
         self._generation += 1
         self._pending = []
+        self._arrivals.clear()
         self._camera_set = False
         for name in list(self._data):
             self.remove(name)
@@ -287,9 +295,10 @@ class Viewport(QWidget):
     def _set_clouds_visible(self, visible: bool, render: bool = True) -> None:
         if self.plotter is None:
             return
+        actors = self.plotter.renderer.actors  # pyvista builds this dict on each access
         for name, kind in self._kinds.items():
-            if kind == "cloud" and name in self.plotter.renderer.actors:
-                self.plotter.renderer.actors[name].SetVisibility(bool(visible))
+            if kind == "cloud" and name in actors:
+                actors[name].SetVisibility(bool(visible))
         if self._cloud_bar in self.plotter.scalar_bars.keys():
             self.plotter.scalar_bars[self._cloud_bar].SetVisibility(bool(visible))
         if render:
@@ -357,11 +366,28 @@ class Viewport(QWidget):
                 self.clouds_shown.emit([])
             return names
         loader = _ViewLoader(jobs, self._generation, self)
-        loader.loaded.connect(self._view_loaded)
+        loader.loaded.connect(lambda *args: self._arrive(self._view_loaded, *args))
         loader.finished.connect(loader.deleteLater)
         self._loader = loader
         loader.start()
         return names
+
+    def _arrive(self, handler: Any, *args: Any) -> None:
+        """Queue what a loader thread read; :meth:`_drain` hands it to VTK one item a turn.
+
+        Loaders read faster than VTK takes the data: their signals would pile up and
+        be delivered in one batch, holding the event loop for the sum of them.
+        """
+        self._arrivals.append((handler, args))
+        if not self._drain_timer.isActive():
+            self._drain_timer.start()
+
+    def _drain(self) -> None:
+        if self._arrivals:
+            handler, args = self._arrivals.pop(0)
+            handler(*args)
+        if self._arrivals:
+            self._drain_timer.start()
 
     def _view_loaded(self, generation: int, name: str, pts: np.ndarray, scalars: dict) -> None:
         if generation != self._generation:
@@ -414,7 +440,8 @@ class Viewport(QWidget):
         if not npz.is_file():
             return False
         loader = _MeshLoader(npz, self)
-        loader.loaded.connect(lambda mesh, image: self._model_loaded(name, mesh, image))
+        loader.loaded.connect(lambda arrays, image: self._arrive(self._model_loaded, name,
+                                                                 arrays, image))
         loader.finished.connect(loader.deleteLater)
         self._mesh_loader = loader
         loader.start()
@@ -433,6 +460,13 @@ class Viewport(QWidget):
         self.show_clouds.blockSignals(False)
         self._set_clouds_visible(False, render=False)
         self.show_mesh(mesh, name=name, texture=image, render=False)
+        # the first frame of the new mesh (texture and vertex upload) in the next turn of the
+        # event loop, so that neither turn holds the window for long
+        QTimer.singleShot(0, lambda: self._model_drawn(name))
+
+    def _model_drawn(self, name: str) -> None:
+        if self.plotter is None:
+            return
         self._auto_camera()
         self.model_shown.emit(name)
 
@@ -542,11 +576,15 @@ class Viewport(QWidget):
 
     # ----------------------------------------------------------------- camera
     def _bounds(self) -> tuple[np.ndarray, float]:
-        pts = [np.asarray(d.points) for d in self._data.values() if d.n_points]
-        if not pts:
+        """Centre and diagonal (mm) of what is visible, from VTK's cached dataset bounds."""
+        actors = self.plotter.renderer.actors if self.plotter is not None else {}
+        boxes = [np.asarray(d.bounds, dtype=np.float64).reshape(3, 2)
+                 for n, d in self._data.items()
+                 if d.n_points and (n not in actors or actors[n].GetVisibility())]
+        if not boxes:
             return np.array([0.0, 0.0, 1100.0]), 300.0
-        allp = np.concatenate(pts)
-        lo, hi = allp.min(axis=0), allp.max(axis=0)
+        lo = np.min([b[:, 0] for b in boxes], axis=0)
+        hi = np.max([b[:, 1] for b in boxes], axis=0)
         return (lo + hi) / 2, float(max(np.linalg.norm(hi - lo), 1.0))
 
     def set_standard_view(self, which: str, render: bool = True) -> None:

@@ -253,7 +253,13 @@ def test_turntable_session_to_textured_mesh_export_and_reopen(window, qtbot, tmp
     from fringescan.processing.session import read_ply
 
     ply = read_ply(session / "view_000" / "results" / "points.ply")
-    assert w.viewport.dataset("graph_result").n_points == len(ply["x"])
+    shown_pts = np.asarray(w.viewport.dataset("graph_result").points)
+    every = int(np.ceil(len(ply["x"]) / (DISPLAY_BUDGET // 4)))  # drawn thinned
+    ply_pts = np.stack([ply["x"], ply["y"], ply["z"]], axis=1)[::every]
+    assert len(shown_pts) == len(ply_pts)
+    # placed by the turntable like the view clouds: view 0 is at angle 0, so unchanged
+    # (PLY coordinates are float32: 1e-3 mm at 1100 mm)
+    assert np.allclose(shown_pts, ply_pts, atol=1e-3)
     w.editor.fit_view()
     w.screenshot(SHOTS / "window_graph.png")
     w.viewport.remove("graph_result")
