@@ -392,9 +392,7 @@ class Viewport(QWidget):
     def _view_loaded(self, generation: int, name: str, pts: np.ndarray, scalars: dict) -> None:
         if generation != self._generation:
             return  # a newer show_session replaced this one
-        self.show_cloud(name, pts, scalars, render=False)
-        if not self.show_clouds.isChecked():
-            self.plotter.renderer.actors[name].SetVisibility(False)
+        self.show_cloud(name, pts, scalars, render=False)  # hidden if the box is unticked
         if name in self._pending:
             self._pending.remove(name)
         # One render per view: each uploads one view's points, so no single frame stalls
@@ -537,7 +535,11 @@ class Viewport(QWidget):
                                                        if k == "cloud")))
             else:
                 kw.update(color=_view_colour(name), show_scalar_bar=False)
-            self._add_quietly(data, kw)
+            actor = self._add_quietly(data, kw)
+            if not self.show_clouds.isChecked():  # a redrawn cloud keeps the box's choice
+                actor.SetVisibility(False)
+                if self._cloud_bar in p.scalar_bars.keys():
+                    p.scalar_bars[self._cloud_bar].SetVisibility(False)
         else:
             st = self._mesh_style[name]
             kw = {"name": name, "reset_camera": False, "pickable": True,
@@ -555,12 +557,12 @@ class Viewport(QWidget):
             p.render()
         self.contents_changed.emit()
 
-    def _add_quietly(self, data: Any, kw: dict) -> None:
-        """``add_mesh`` without the render pyvista makes when it adds a scalar bar."""
+    def _add_quietly(self, data: Any, kw: dict) -> Any:
+        """``add_mesh`` without the render pyvista makes when it adds a scalar bar; the actor."""
         p = self.plotter
         p.suppress_rendering = True
         try:
-            p.add_mesh(data, **kw)
+            return p.add_mesh(data, **kw)
         finally:
             p.suppress_rendering = False
 

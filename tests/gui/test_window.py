@@ -466,6 +466,27 @@ def test_viewport_shows_meshes_with_scalars_and_texture(window):
     assert vp.actor_names() == ["textured_bunny"]
 
 
+
+def test_hidden_clouds_stay_hidden_when_restyled(window):
+    """Unticking "view clouds" hides the clouds and their scale bar; a new colour map redraws
+    the clouds and must keep both hidden until the box is ticked again."""
+    vp = window.viewport
+    rng = np.random.default_rng(0)
+    for k in range(2):
+        pts = rng.normal([0.0, 0.0, 1100.0], 20.0, (500, 3))
+        vp.show_cloud(f"view_{k:03d}", pts, {"z": pts[:, 2], "intensity": rng.random(500)})
+    bars = vp.plotter.scalar_bars
+    vp.show_clouds.setChecked(False)
+    for key in ("intensity", "z", "solid", "z"):
+        vp.color_by.setCurrentText(key)
+        actors = vp.plotter.renderer.actors
+        assert not any(actors[f"view_{k:03d}"].GetVisibility() for k in range(2)), key
+        assert not any(bar.GetVisibility() for bar in bars.values()), key
+    vp.show_clouds.setChecked(True)
+    actors = vp.plotter.renderer.actors
+    assert all(actors[f"view_{k:03d}"].GetVisibility() for k in range(2))
+    assert list(bars.keys()) == ["z (mm)"] and bars["z (mm)"].GetVisibility()
+
 def test_gui_subcommand_and_project_refusals(tmp_path):
     import argparse
     import json
