@@ -675,6 +675,42 @@ def _vertex_normals(mesh: Mesh) -> np.ndarray:
     return np.divide(n, ln, out=np.zeros_like(n), where=ln > 0)
 
 
+def _closest_barycentric(p: np.ndarray, a: np.ndarray, b: np.ndarray,
+                         c: np.ndarray) -> np.ndarray:
+    """Barycentric coordinates (n, 3) of the point of triangle ``abc`` nearest to ``p`` (2D).
+
+    Inside the triangle that is ``p`` itself; outside it is the nearest point of
+    the nearest edge. (Clipping negative coordinates to 0 instead moves a point
+    just outside a thin triangle far along it: at a sphere's pole, where 60
+    slivers meet, that put texels 5 levels off the interpolated colour.)
+    Degenerate triangles (zero area) fall back to their nearest edge."""
+    e1, e2, ep = b - a, c - a, p - a
+    det = e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]
+    ok = np.abs(det) > 1e-12
+    safe = np.where(ok, det, 1.0)
+    l1 = (ep[:, 0] * e2[:, 1] - ep[:, 1] * e2[:, 0]) / safe
+    l2 = (e1[:, 0] * ep[:, 1] - e1[:, 1] * ep[:, 0]) / safe
+    lam = np.column_stack([1.0 - l1 - l2, l1, l2])
+    out = ~ok | (lam.min(axis=1) < 0.0)
+    if np.any(out):
+        q, corners = p[out], (a[out], b[out], c[out])
+        best = np.full(len(q), np.inf)
+        res = np.zeros((len(q), 3))
+        for i, j in ((0, 1), (1, 2), (2, 0)):
+            u, w = corners[i], corners[j]
+            d = w - u
+            dd = np.einsum("ij,ij->i", d, d)
+            t = np.clip(np.einsum("ij,ij->i", q - u, d) / np.where(dd > 0, dd, 1.0), 0.0, 1.0)
+            dist = np.linalg.norm(u + t[:, None] * d - q, axis=1)
+            closer = dist < best
+            best = np.where(closer, dist, best)
+            res[closer] = 0.0
+            res[closer, i] = 1.0 - t[closer]
+            res[closer, j] = t[closer]
+        lam[out] = res
+    return lam
+
+
 def texture_atlas(mesh: Mesh, *, size_px: int = 2048, gutter_px: int = 2,
                   method: str = "auto") -> TexturedMesh:
     """UV-unwrap a vertex-coloured mesh and bake its colours into a texture image.
@@ -721,11 +757,12 @@ def texture_atlas(mesh: Mesh, *, size_px: int = 2048, gutter_px: int = 2,
     (``cv2.fillConvexPoly``, 1/256 px sub-pixel precision) into a map of
     triangle ids; every covered texel centre ``p`` gets the barycentric
     interpolation ``c(p) = sum_i lambda_i(p) c_i`` of the corner colours
-    (``lambda`` clipped to [0, 1] and renormalised for texels whose centre
-    lies just outside the triangle), i.e. the same piecewise-linear colour
-    field that vertex-colour rendering (Gouraud) shows. Every empty texel
-    (gutter and background) then takes the colour of the nearest covered
-    texel (Euclidean distance transform), so no sampling reads black. Texel
+    (for a texel whose centre lies just outside the triangle that covers it,
+    the colour of the triangle's nearest point, within 0.71 px), i.e. the
+    same piecewise-linear colour field that vertex-colour rendering (Gouraud)
+    shows. Every empty texel (gutter and background) then takes the colour of
+    the nearest covered texel (Euclidean distance transform), so no sampling
+    reads black. Texel
     ``(col, row)`` has its centre at ``u = (col + 0.5) / W``,
     ``v = 1 - (row + 0.5) / H``.
 
@@ -804,16 +841,8 @@ def texture_atlas(mesh: Mesh, *, size_px: int = 2048, gutter_px: int = 2,
         cv2.fillConvexPoly(ids, fixed[t], int(k), lineType=cv2.LINE_8, shift=8)
     rows, cols = np.nonzero(ids >= 0)
     k = ids[rows, cols]
-    a, b, c = px[tris[k, 0]], px[tris[k, 1]], px[tris[k, 2]]
     p = np.column_stack([cols, rows]).astype(np.float64)
-    e1, e2, ep = b - a, c - a, p - a
-    det = e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]
-    ok = np.abs(det) > 1e-12
-    det = np.where(ok, det, 1.0)
-    l1 = np.where(ok, (ep[:, 0] * e2[:, 1] - ep[:, 1] * e2[:, 0]) / det, 1 / 3)
-    l2 = np.where(ok, (e1[:, 0] * ep[:, 1] - e1[:, 1] * ep[:, 0]) / det, 1 / 3)
-    lam = np.clip(np.column_stack([1.0 - l1 - l2, l1, l2]), 0.0, 1.0)
-    lam /= lam.sum(axis=1, keepdims=True)
+    lam = _closest_barycentric(p, px[tris[k, 0]], px[tris[k, 1]], px[tris[k, 2]])
     cc = colors[src[tris[k]]]  # (n, 3 corners, 3 channels)
     img = np.zeros((size, size, 3), np.float64)
     img[rows, cols] = np.einsum("nk,nkc->nc", lam, cc)

@@ -10,7 +10,12 @@ import numpy as np
 import pytest
 
 from fringescan.processing.export import export_mesh
-from fringescan.processing.meshing import Mesh, mesh_properties, texture_atlas
+from fringescan.processing.meshing import (
+    Mesh,
+    _closest_barycentric,
+    mesh_properties,
+    texture_atlas,
+)
 
 RADIUS = 25.0  # mm
 SIZE = 512  # px: a fast atlas; triangles still cover many texels
@@ -51,16 +56,21 @@ def _corner_bound(uvs: np.ndarray, shape: tuple, vertices: np.ndarray,
                   triangles: np.ndarray) -> np.ndarray:
     """Per-vertex bound on |texture(uv) - colour| (colour units).
 
-    The baked field is the piecewise-linear interpolant of the vertex colours
-    in texel space, exact at covered texel centres up to uint8 rounding
-    (0.5 / 255). Bilinear sampling at a corner mixes 4 texels whose centres lie
-    within sqrt(2) px of it; a texel outside the chart (gutter) copies the
-    nearest covered texel, at most another sqrt(2) px away (true at chart
-    corners no sharper than 45 degrees; the per-triangle cells have exactly
-    45 degree tips). So each texel holds the field at most 2 sqrt(2) px from
-    the corner, and the error is below 0.5/255 + 2 sqrt(2) * G, G the steepest
-    texel-space colour gradient of the triangles around the vertex (computed
-    here from the UVs and colours)."""
+    Each texel holds the piecewise-linear interpolant of the vertex colours at
+    some point ``x`` of the chart, up to uint8 rounding (0.5 / 255): a covered
+    texel at its centre, or at the nearest point of its triangle when the
+    centre lies just outside it (within rho = sqrt(2)/2 px, half a texel's
+    diagonal); a gutter texel copies the nearest covered texel. Bilinear
+    sampling at a corner ``c`` mixes 4 texels whose centres ``q`` lie within
+    sqrt(2) px of it. The texel holding ``c`` (its vertex pixel, which the
+    rasteriser always covers) is within rho of ``c``, so a gutter ``q``'s
+    nearest covered texel is within sqrt(2) + rho of ``q`` and holds a point
+    within rho of itself: ``|x - c| <= sqrt(2) + (sqrt(2) + rho) + rho
+    = 3 sqrt(2)`` px, with no assumption on the chart's corner angles. The
+    error is then below 0.5/255 + 3 sqrt(2) * G, G the steepest texel-space
+    colour gradient of the triangles within two rings of the vertex (a path
+    of 4.2 px from ``c`` can leave its own triangles where they are small),
+    computed here from the UVs and colours."""
     h, w = shape[:2]
     p = np.column_stack([uvs[:, 0] * w, (1.0 - uvs[:, 1]) * h])
     c = _colour(vertices)
@@ -68,9 +78,11 @@ def _corner_bound(uvs: np.ndarray, shape: tuple, vertices: np.ndarray,
     m = np.stack([p[f[:, 1]] - p[f[:, 0]], p[f[:, 2]] - p[f[:, 0]]], axis=1)
     dc = np.stack([c[f[:, 1]] - c[f[:, 0]], c[f[:, 2]] - c[f[:, 0]]], axis=1)
     g = np.linalg.norm(np.linalg.solve(m, dc), axis=1).max(axis=1)  # (F,) per texel
-    gv = np.zeros(len(vertices))
-    np.maximum.at(gv, f.ravel(), np.repeat(g, 3))
-    return 0.5 / 255 + 2 * np.sqrt(2) * gv
+    for _ in range(2):  # one ring, then two: vertex <- its triangles <- their vertices
+        gv = np.zeros(len(vertices))
+        np.maximum.at(gv, f.ravel(), np.repeat(g, 3))
+        g = gv[f].max(axis=1)
+    return 0.5 / 255 + 3 * np.sqrt(2) * gv
 
 
 def test_atlas_uvs_and_seams(sphere, atlas):
@@ -90,13 +102,97 @@ def test_atlas_uvs_and_seams(sphere, atlas):
 
 
 def test_texture_reproduces_vertex_colours(atlas):
-    """Measured at 512 px (1742 -> ~1866 vertices): worst corner 0.75 of its bound (3.3
-    levels), median error 0.34 levels; at 2048 px 0.71 of the bound, 0.8 levels max."""
+    """Measured over 5 atlases at 512 px (1742 -> ~1866 vertices): worst corner 0.22 of its
+    bound (1.3 levels), median error 0.33 levels; at 2048 px 0.50 of the bound, 0.6 levels max.
+    (Before texels were evaluated at their triangle's nearest point: 0.75-0.84 of a 2 sqrt(2)
+    bound, 3.9 levels at the poles, and one CI run over it.)"""
     t = atlas
     err = np.abs(_bilinear(t.image, t.uvs) - _colour(t.vertices)).max(axis=1)
     bound = _corner_bound(t.uvs, t.image.shape, t.vertices, t.triangles)
     assert np.all(err <= bound), (err / bound).max()
 
+
+
+def test_texels_at_a_fan_of_slivers_hold_the_interpolated_colour(sphere, atlas):
+    """Each texel centre near a pole (60 slivers of 6 degrees meet there) against the
+    interpolant of the triangle that contains it. A texel the rasteriser gave to a neighbour
+    holds the neighbour's nearest point, within rho = sqrt(2)/2 px, so the error is below
+    0.5/255 + rho * G, G the star's steepest texel-space gradient. (Clipped barycentrics
+    put these texels up to 5 levels off, against a bound of about 1.5 levels.)"""
+    t = atlas
+    size = t.image.shape[0]
+    p = np.column_stack([t.uvs[:, 0] * size - 0.5, (1.0 - t.uvs[:, 1]) * size - 0.5])
+    c = _colour(t.vertices)
+    checked = 0
+    for pole in np.nonzero(np.isin(t.source_index, [0, 1]))[0]:
+        star = t.triangles[(t.triangles == pole).any(axis=1)]
+        a, b, cc = p[star[:, 0]], p[star[:, 1]], p[star[:, 2]]
+        m = np.stack([b - a, cc - a], axis=2)  # (S, 2, 2) columns e1, e2
+        dc = np.stack([c[star[:, 1]] - c[star[:, 0]], c[star[:, 2]] - c[star[:, 0]]], axis=1)
+        g = np.linalg.norm(np.linalg.solve(np.transpose(m, (0, 2, 1)), dc), axis=1).max()
+        cols, rows = np.meshgrid(np.arange(-3, 4) + round(p[pole, 0]),
+                                 np.arange(-3, 4) + round(p[pole, 1]))
+        for q in np.column_stack([cols.ravel(), rows.ravel()]).astype(float):
+            lam12 = np.linalg.solve(m, (q - a)[:, :, None])[:, :, 0]
+            lam = np.column_stack([1 - lam12.sum(axis=1), lam12])
+            inside = np.nonzero(lam.min(axis=1) >= 0)[0]
+            if len(inside) == 0:
+                continue  # outside the fan (the pole lies on a chart's border)
+            k = inside[0]
+            want = lam[k] @ c[star[k]]
+            got = t.image[int(q[1]), int(q[0])] / 255.0
+            assert np.abs(got - want).max() <= 0.5 / 255 + np.sqrt(0.5) * g + 1e-9, (q, g)
+            checked += 1
+    assert checked >= 20  # each pole is surrounded by about 49 texels of its own fan
+
+
+def test_closest_barycentric_is_the_nearest_point_of_the_triangle():
+    """Against brute force: the nearest of 20k points spread over each triangle (the grid of
+    barycentric steps 1/199 is 0.5 % of the edge, so brute force is worse by at most that)."""
+    rng = np.random.default_rng(5)
+    i, j = np.meshgrid(np.arange(200), np.arange(200))
+    keep = i + j <= 199
+    grid = np.column_stack([199 - i[keep] - j[keep], i[keep], j[keep]]) / 199.0
+    for thin in (1.0, 0.02):  # ordinary and sliver triangles
+        tri = rng.normal(0, 5, (40, 3, 2))
+        tri[:, 2] = tri[:, 0] + thin * (tri[:, 2] - tri[:, 0])
+        q = rng.normal(0, 8, (40, 2))
+        lam = _closest_barycentric(q, tri[:, 0], tri[:, 1], tri[:, 2])
+        assert np.all(lam >= 0) and np.allclose(lam.sum(axis=1), 1)
+        x = np.einsum("nk,nkd->nd", lam, tri)
+        for n in range(40):
+            pts = grid @ tri[n]
+            brute = np.linalg.norm(pts - q[n], axis=1).min()
+            edge = np.linalg.norm(tri[n] - np.roll(tri[n], 1, axis=0), axis=1).max()
+            assert brute - 0.005 * edge <= np.linalg.norm(x[n] - q[n]) <= brute + 1e-12
+        inside = lam.min(axis=1) > 0  # a point inside keeps its own coordinates
+        assert np.allclose(x[inside], q[inside])
+
+
+def test_rasteriser_covers_what_the_bound_assumes():
+    """The two facts of cv2.fillConvexPoly (LINE_8, 1/256 px) that _corner_bound relies on,
+    over 4000 random triangles, a fifth of them slivers: every vertex has a covered texel
+    centre within rho = sqrt(2)/2 px, and every covered centre lies within rho of the
+    triangle."""
+    import cv2
+
+    rng = np.random.default_rng(7)
+    rho = np.sqrt(0.5) + 1e-9
+    for n in range(4000):
+        a = rng.uniform(10, 20, 2)
+        tri = np.array([a, a + rng.normal(0, 3, 2), a + rng.normal(0, 3, 2)])
+        if n % 5 == 0:
+            tri[2] = tri[0] + 0.01 * (tri[2] - tri[0])
+        ids = np.zeros((32, 32), np.uint8)
+        cv2.fillConvexPoly(ids, np.round(tri * 256).astype(np.int32), 1, lineType=cv2.LINE_8,
+                           shift=8)
+        rows, cols = np.nonzero(ids)
+        q = np.column_stack([cols, rows]).astype(float)
+        near = np.linalg.norm(q[None] - tri[:, None], axis=2).min(axis=1)
+        assert np.all(near <= rho), (tri, near)
+        lam = _closest_barycentric(q, *(np.repeat(tri[k][None], len(q), axis=0)
+                                        for k in range(3)))
+        assert np.all(np.linalg.norm(lam @ tri - q, axis=1) <= rho), tri
 
 def test_no_black_in_gutter(atlas):
     """Colours are in [0.1, 0.9]; the gutter and the background are filled from the charts, so
