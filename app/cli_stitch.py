@@ -88,10 +88,13 @@ def cmd_mesh(args: argparse.Namespace) -> int:
 
     t0 = time.time()
     props = mesh_session(args.session, depth=args.depth, trim=args.trim,
-                         voxel_mm=args.voxel_mm, smooth=args.smooth, triangles=args.triangles)
+                         voxel_mm=args.voxel_mm, smooth=args.smooth, triangles=args.triangles,
+                         colour_white=None if args.raw_colours else args.colour_white)
+    g = props.get("colour_gain")
+    gain = "" if g is None else f"colour gain {g:.2f}, "
     print(f"mesh: {props['triangles']} triangles, watertight {props['watertight']}, area "
           f"{props['area_mm2']:.0f} mm^2, volume {props['volume_mm3']:.0f} mm^3 "
-          f"({time.time() - t0:.1f} s) -> {model_paths(args.session)['mesh']}")
+          f"({gain}{time.time() - t0:.1f} s) -> {model_paths(args.session)['mesh']}")
     return 0
 
 
@@ -106,7 +109,7 @@ def cmd_export(args: argparse.Namespace) -> int:
                                 texture_size_px=args.texture_size)
     prov = json.loads(files[-1].read_text(encoding="utf-8"))
     print(f"wrote {', '.join(str(f) for f in files)} (mm; "
-          f"{len(prov.get('frame_hashes') or {})} frame hashes)")
+          f"{len(prov.get('raw_frames_sha256') or {})} frame hashes)")
     return 0
 
 
@@ -159,6 +162,11 @@ def add_commands(subparsers: Any) -> None:
                    help="Taubin smoothing iterations (default 0)")
     m.add_argument("--triangles", type=int, default=0,
                    help="triangle budget (default 0: no decimation)")
+    m.add_argument("--colour-white", type=float, default=0.95,
+                   help="the brightest 1%% of the surface is scaled to this grey, one gain for "
+                        "the whole model (default 0.95; the gain is in model/mesh.json)")
+    m.add_argument("--raw-colours", action="store_true",
+                   help="keep the fringe background as a fraction of full scale (no gain)")
     m.set_defaults(func=_guarded(cmd_mesh))
 
     e = subparsers.add_parser(

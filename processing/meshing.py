@@ -644,6 +644,30 @@ class TexturedMesh:
     method: str = "uvatlas"
 
 
+def stretch_colours(colors: np.ndarray, *, white: float = 0.95,
+                    quantile: float = 0.99) -> tuple[np.ndarray, float]:
+    """Scale colours linearly so that their ``quantile`` becomes ``white``; ``(colours, gain)``.
+
+    The fringe background that colours a scan is typically a third of the
+    camera's full scale, so a model coloured by it looks dark. One gain for the
+    whole model keeps every ratio between two surface points (the shading and
+    the albedo contrast are untouched); only the brightest ``1 - quantile``
+    clip at 1. NaN rows (unseen vertices) stay NaN. The gain is never below 1
+    (a model already bright is left as it is) and is 1 when nothing is seen.
+
+    >>> c, g = stretch_colours(np.array([[0.1, 0.1, 0.1], [0.3, 0.3, 0.3]]), quantile=1.0)
+    >>> round(g, 4), c[:, 0].round(4).tolist()
+    (3.1667, [0.3167, 0.95])
+    """
+    if not 0.0 < white <= 1.0 or not 0.0 < quantile <= 1.0:
+        raise ValueError(f"white and quantile must be in (0, 1], got {white}, {quantile}")
+    c = np.asarray(colors, dtype=np.float64)
+    seen = c[np.all(np.isfinite(c), axis=1)]
+    top = float(np.quantile(seen.max(axis=1), quantile)) if len(seen) else 0.0
+    gain = max(1.0, white / top) if top > 0 else 1.0
+    return np.clip(c * gain, 0.0, 1.0), gain
+
+
 def _per_triangle_uvs(n_tri: int, size: int, gutter: int) -> np.ndarray:
     """(3 n_tri, 2) corner UVs: two right triangles per square cell, apart by 2 gutters."""
     n = int(np.ceil(np.sqrt((n_tri + 1) // 2)))

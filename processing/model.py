@@ -133,11 +133,13 @@ def stitch_session(session_path: str | os.PathLike, *, voxel_mm: float = 1.0,
 
 def mesh_session(session_path: str | os.PathLike, *, depth: int = 8, trim: float = 0.02,
                  voxel_mm: float = 0.5, smooth: int = 0, triangles: int = 0,
+                 colour_white: float | None = 0.95,
                  progress: Progress | None = None) -> dict:
     """Fuse the registered views into a watertight mesh; writes ``model/mesh.ply`` and ``.json``.
 
     Screened Poisson reconstruction, density trimming, hole filling, optional
-    Taubin smoothing and decimation, per-vertex colour blended across views.
+    Taubin smoothing and decimation, per-vertex colour blended across views
+    and stretched by one gain (:func:`~fringescan.processing.meshing.stretch_colours`).
 
     Parameters
     ----------
@@ -153,13 +155,20 @@ def mesh_session(session_path: str | os.PathLike, *, depth: int = 8, trim: float
         Taubin smoothing iterations (0: none).
     triangles : int
         Triangle budget (0: no decimation).
+    colour_white : float or None
+        The 99th percentile of the seen vertices' colours is scaled to this
+        (default 0.95; the fringe background alone is about 0.3 of full
+        scale); None keeps the background as a fraction of full scale.
+        Unseen vertices are grey 0.5 either way.
     progress : Progress, optional
 
     Returns
     -------
     dict
         :func:`~fringescan.processing.meshing.mesh_properties` (triangles,
-        watertight, area_mm2, volume_mm3, ...) plus ``parameters``.
+        watertight, area_mm2, volume_mm3, ...) plus ``parameters`` and
+        ``colour_gain`` (the colours divided by it are the background as a
+        fraction of the camera's full scale).
 
     Raises
     ------
@@ -178,6 +187,7 @@ def mesh_session(session_path: str | os.PathLike, *, depth: int = 8, trim: float
         mesh_properties,
         poisson_mesh,
         smooth_mesh,
+        stretch_colours,
     )
     from fringescan.processing.registration import read_session_views
     from fringescan.processing.session import atomic_write_bytes, atomic_write_text
@@ -206,16 +216,22 @@ def mesh_session(session_path: str | os.PathLike, *, depth: int = 8, trim: float
         progress.update(0.75, f"decimating to {triangles} triangles")
         mesh = decimate_mesh(mesh, triangles)
     check_cancelled(progress)
+    gain = None
     if all(v.colors is not None for v in views):
         progress.update(0.8, "blending the views' colours")
         col = blend_vertex_colors(mesh.vertices, views, poses, merged=merged,
                                   radius_mm=2.0 * voxel_mm)
+        gain = 1.0
+        if colour_white is not None:
+            col, gain = stretch_colours(col, white=colour_white)
         mesh.vertex_colors = np.nan_to_num(col, nan=0.5)
     paths = model_paths(session_path)
     atomic_write_bytes(paths["mesh"], ply_bytes(mesh))
     props = mesh_properties(mesh)
     props["parameters"] = {"depth": depth, "trim": trim, "voxel_mm": voxel_mm,
-                           "smooth": smooth, "triangles": triangles}
+                           "smooth": smooth, "triangles": triangles,
+                           "colour_white": colour_white}
+    props["colour_gain"] = gain
     atomic_write_text(paths["mesh_info"], json.dumps(props, indent=1))
     progress.update(1.0, f"mesh: {props['triangles']} triangles")
     return props

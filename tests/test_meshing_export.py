@@ -16,6 +16,7 @@ from fringescan.processing.meshing import (
     mesh_properties,
     poisson_mesh,
     smooth_mesh,
+    stretch_colours,
 )
 
 RADIUS = 25.0  # mm
@@ -165,12 +166,22 @@ def test_cli_scan_process_stitch_mesh_export(tmp_path, capsys):
     assert _cli(["stitch", str(s), "--quiet"]) == 0
     reg = json.loads((s / "model" / "registration.json").read_text())
     assert all(d["merged"] for d in reg["diagnostics"])
+    assert _cli(["mesh", str(s), "--depth", "7", "--raw-colours"]) == 0
+    assert json.loads((s / "model" / "mesh.json").read_text())["colour_gain"] == 1.0
+    capsys.readouterr()
     assert _cli(["mesh", str(s), "--depth", "7"]) == 0
+    # The rig's brightest background is white_level * albedo * (1/2 + ambient) = 0.8 * 0.8 *
+    # 0.52 = 0.333 of full scale (a frontal surface), so the gain to 0.95 is at least 2.85.
+    info = json.loads((s / "model" / "mesh.json").read_text())
+    assert info["colour_gain"] >= 0.95 / 0.333 - 0.05  # 0.05: the camera's noise at the top
+    assert f"colour gain {info['colour_gain']:.2f}" in capsys.readouterr().out
+    capsys.readouterr()
     for fmt in ("stl", "step"):
         assert _cli(["export", str(s), "--format", fmt]) == 0
     side = json.loads((s / "model" / "mesh.step.json").read_text())
     n_frames = sum(len(v.get("frames", [])) for v in Session.open(s).views)
     assert n_frames == 4 * 14 and len(side["raw_frames_sha256"]) == n_frames  # every raw frame
+    assert capsys.readouterr().out.count(f"(mm; {n_frames} frame hashes)") == 2
     assert _cli(["export", str(s), "--format", "glb", "--texture-size", "256"]) == 0
     glb_side = json.loads((s / "model" / "mesh.glb.json").read_text())
     assert glb_side["extra"]["texture"]["size_px"] == 256
@@ -222,3 +233,27 @@ def test_blend_vertex_colors_prefers_frontal_interior_views():
                   np.full(plane.shape, 0.8), name="B")
     out = blend_vertex_colors(np.array([[0.0, 0.0, 500.0]]), [a, b], np.stack([np.eye(4), T]))
     assert out[0, 0] == pytest.approx(0.4, abs=0.01)
+
+
+def test_stretch_colours_is_one_gain_to_the_chosen_white():
+    """Grey levels 0.05..0.35 (a scan's fringe background) and a few unseen rows: the 99th
+    percentile becomes exactly the white asked for, every ratio between two seen vertices
+    below it is kept (one linear gain), only the top 1 % clip, NaN rows stay NaN."""
+    rng = np.random.default_rng(3)
+    g = rng.uniform(0.05, 0.35, 10_000)
+    c = np.column_stack([g, 0.9 * g, 0.8 * g])
+    c[:25] = np.nan
+    out, gain = stretch_colours(c, white=0.95)
+    seen = np.all(np.isfinite(c), axis=1)
+    top = np.quantile(c[seen].max(axis=1), 0.99)
+    assert gain == pytest.approx(0.95 / top, rel=1e-12)
+    assert np.quantile(out[seen].max(axis=1), 0.99) == pytest.approx(0.95, rel=1e-12)
+    below = seen & (c.max(axis=1) * gain <= 1.0)
+    np.testing.assert_allclose(out[below], c[below] * gain, rtol=1e-12)
+    assert np.all(out[seen] <= 1.0) and (~below[seen]).mean() <= 0.01
+    assert np.all(np.isnan(out[~seen]))
+    # a bright model keeps its colours; nothing seen, gain 1; bad arguments refused
+    assert stretch_colours(np.full((4, 3), 0.99))[1] == 1.0
+    assert stretch_colours(np.full((4, 3), np.nan))[1] == 1.0
+    with pytest.raises(ValueError, match="white"):
+        stretch_colours(c, white=1.5)
