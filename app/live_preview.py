@@ -63,6 +63,7 @@ from PySide6.QtWidgets import (
 )
 
 from fringescan.app.image_views import ImageCanvas, PlotWidget, frame_histogram, to_display_image
+from fringescan.app.widgets import exposure_spin_box
 
 __all__ = ["PATTERNS", "LivePreview", "PreviewSettings", "PreviewWorker", "preview_pattern"]
 
@@ -467,13 +468,7 @@ class LivePreview(QWidget):
         self.object.setToolTip("built-in mesh of the virtual rig, or a mesh file in mm "
                                "(press Enter)")
         self._object_name = "bunny"  # the committed name, not a half-typed path
-        self.exposure = QDoubleSpinBox()
-        self.exposure.setRange(0.01, 1000.0)
-        self.exposure.setDecimals(2)
-        self.exposure.setValue(10.0)
-        self.exposure.setSuffix(" ms")
-        self.exposure.setToolTip("camera exposure: 10 ms fills 82 % of the full well on white; "
-                                 "watch the red saturated bins of the histogram")
+        self.exposure = exposure_spin_box("watch the red saturated bins of the histogram")
         self.pattern = QComboBox()
         self.pattern.addItems(list(PATTERNS))
         self.period = QDoubleSpinBox()

@@ -42,6 +42,7 @@ from PySide6.QtWidgets import (
     QWidget,
 )
 
+from fringescan.app.widgets import exposure_spin_box
 from fringescan.processing.progress import Progress, SubProgress, check_cancelled, ensure_progress
 
 __all__ = [
@@ -651,13 +652,7 @@ class SessionPanel(QWidget):
         self.bits.setRange(1, 14)
         self.bits.setToolTip("projector bit depth: each bit halves the frame rate (Table 4.1)")
         self.rate = QLabel("")
-        self.exposure = QDoubleSpinBox()
-        self.exposure.setRange(0.01, 1000.0)
-        self.exposure.setDecimals(2)
-        self.exposure.setValue(10.0)
-        self.exposure.setSuffix(" ms")
-        self.exposure.setToolTip("camera exposure: 10 ms fills 82 % of the full well on white; "
-                                 "longer saturates (see the histogram)")
+        self.exposure = exposure_spin_box("longer saturates (see the histogram)")
         self.n_views = QSpinBox()
         self.n_views.setRange(1, 360)
         self.n_views.setValue(12)

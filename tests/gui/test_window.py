@@ -16,6 +16,7 @@ if not os.environ.get("DISPLAY") and not os.environ.get("WAYLAND_DISPLAY"):
 pytest.importorskip("PySide6", reason="the GUI tests need PySide6 (the gui extra)")
 pytest.importorskip("pytestqt", reason="the GUI tests need pytest-qt (the test extra)")
 
+import json
 import subprocess
 import sys
 import threading
@@ -358,8 +359,9 @@ def _check_model_against_the_rig(model, texture_image, session):
     Texture: the atlas sampled at each vertex's UV (OBJ convention, v up: row
     (1 - v) H) must give the colour the full mesh carries at that place (its nearest
     vertex, 0.7 mm away at most): the fringe background varies over a few mm, so the
-    median difference stays under 2 % of full scale, while a flipped or shifted atlas
-    reads another part of the surface.
+    median difference stays under 2 % of full scale (times the model's colour gain, one
+    factor on every colour), while a flipped or shifted atlas reads another part of the
+    surface.
     """
     import open3d as o3d
     from scipy.spatial import cKDTree
@@ -394,9 +396,10 @@ def _check_model_against_the_rig(model, texture_image, session):
     diff = np.abs(sampled - fc[j, 0])
     flipped = np.abs(img[np.clip((uv[:, 1] * h).astype(int), 0, h - 1), cols, 0] / 255.0
                      - fc[j, 0])
+    gain = json.loads((session / "model" / "mesh.json").read_text())["colour_gain"]
     print(f"texture vs vertex colours: median |diff| {np.median(diff):.4f} "
-          f"(v flipped: {np.median(flipped):.4f})")
-    assert np.median(diff) < 0.02
+          f"(v flipped: {np.median(flipped):.4f}; colour gain {gain:.2f})")
+    assert np.median(diff) < 0.02 * gain
 
 
 def test_rescan_reproduces_the_view_and_cancel_keeps_frames(window, qtbot, tmp_path):
