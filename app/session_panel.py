@@ -468,7 +468,12 @@ class ProcessWorker(QThread):
 
         proc = self._ctx.Process(target=_child_main, daemon=True,
                                  args=(self._kind, self._kwargs, self._queue, self._cancel))
-        proc.start()
+        try:
+            proc.start()
+        except Exception as exc:  # out of memory or processes, or a frozen/odd interpreter
+            self.failed.emit(f"could not start the {self._kind} process: "
+                             f"{' '.join(str(exc).split())}", exc)
+            return
         outcome = None
         while outcome is None:
             try:

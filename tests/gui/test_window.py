@@ -435,6 +435,28 @@ def test_rescan_reproduces_the_view_and_cancel_keeps_frames(window, qtbot, tmp_p
     assert panel.ring.states[1] == "captured"
 
 
+
+def test_worker_process_that_cannot_start_is_reported(window, qtbot, tmp_path, monkeypatch):
+    """When the OS refuses the worker process (out of memory or process slots), the panel
+    says so, keeps the session as it was and is ready again, instead of staying busy."""
+    from multiprocessing.context import SpawnProcess
+
+    def refuse(self):
+        raise OSError(12, "Cannot allocate memory")
+
+    panel = window.session_panel
+    panel.set_settings(panel.settings().__class__(object="sphere", protocol="demo", views=2,
+                                                  step_deg=180.0))
+    panel.folder.setText(str(tmp_path / "s"))
+    monkeypatch.setattr(SpawnProcess, "start", refuse)
+    failed = []
+    panel.work_failed.connect(failed.append)
+    assert panel.capture()
+    qtbot.waitUntil(lambda: not panel.is_busy, timeout=10000)
+    assert failed == ["could not start the capture process: [Errno 12] Cannot allocate memory"]
+    assert "Cannot allocate memory" in panel.status.text()
+    assert panel.capture_button.isEnabled() and not panel.cancel_button.isEnabled()
+
 def test_viewport_shows_meshes_with_scalars_and_texture(window):
     import pyvista as pv
 
