@@ -153,7 +153,7 @@ def test_closest_barycentric_is_the_nearest_point_of_the_triangle():
     i, j = np.meshgrid(np.arange(200), np.arange(200))
     keep = i + j <= 199
     grid = np.column_stack([199 - i[keep] - j[keep], i[keep], j[keep]]) / 199.0
-    for thin in (1.0, 0.02):  # ordinary and sliver triangles
+    for thin in (1.0, 0.02, 0.0):  # ordinary, sliver and degenerate (zero-area) triangles
         tri = rng.normal(0, 5, (40, 3, 2))
         tri[:, 2] = tri[:, 0] + thin * (tri[:, 2] - tri[:, 0])
         q = rng.normal(0, 8, (40, 2))
