@@ -109,6 +109,8 @@ def test_texture_reproduces_vertex_colours(atlas):
     t = atlas
     err = np.abs(_bilinear(t.image, t.uvs) - _colour(t.vertices)).max(axis=1)
     bound = _corner_bound(t.uvs, t.image.shape, t.vertices, t.triangles)
+    print(f"\natlas {SIZE} px: worst corner {(err / bound).max():.2f} of its bound, max "
+          f"{255 * err.max():.2f} levels, median {255 * np.median(err):.2f} levels")
     assert np.all(err <= bound), (err / bound).max()
 
 
