@@ -149,8 +149,8 @@ def add_commands(subparsers: Any) -> None:
         "mesh", help="fuse the registered views into a watertight mesh",
         description="Screened Poisson reconstruction of the registered views, density "
                     "trimming, hole filling, optional Taubin smoothing and decimation, "
-                    "per-vertex colour blended across views. Writes SESSION/model/mesh.ply "
-                    "(mm).")
+                    "per-vertex colour blended across views and brightened by one gain "
+                    "(--colour-white). Writes SESSION/model/mesh.ply (mm) and mesh.json.")
     m.add_argument("session", help="session folder (after `fringescan stitch`)")
     m.add_argument("--depth", type=int, default=8,
                    help="octree depth (default 8: cell = 1.1 x object size / 256)")

@@ -227,8 +227,8 @@ class MainWindow(QMainWindow):
     def _model_finished(self, result: dict) -> None:
         path = self.session_panel.session_path
         if path:
+            self.viewport.show_model(path)  # hides the clouds before the tab shows them
             self.tabs.setCurrentIndex(TAB_VIEWPORT)
-            self.viewport.show_model(path)
             self.statusBar().showMessage(self.session_panel.last_message, 20000)
 
     def _graph_run_finished(self, results: dict) -> None:

@@ -437,6 +437,12 @@ class Viewport(QWidget):
         npz = model_paths(session_path)["textured"].with_suffix(".npz")
         if not npz.is_file():
             return False
+        # hidden now, not when the mesh arrives: a repaint meanwhile (a tab switch to this
+        # view) then draws no clouds, one frame of up to DISPLAY_BUDGET points saved
+        self.show_clouds.blockSignals(True)
+        self.show_clouds.setChecked(False)
+        self.show_clouds.blockSignals(False)
+        self._set_clouds_visible(False, render=False)
         loader = _MeshLoader(npz, self)
         loader.loaded.connect(lambda arrays, image: self._arrive(self._model_loaded, name,
                                                                  arrays, image))
@@ -453,10 +459,6 @@ class Viewport(QWidget):
         mesh = pv.PolyData(np.asarray(arrays["vertices"], dtype=np.float64),
                            np.hstack([np.full((len(tri), 1), 3), tri]).ravel())
         mesh.active_texture_coordinates = np.asarray(arrays["uvs"], dtype=np.float32)
-        self.show_clouds.blockSignals(True)
-        self.show_clouds.setChecked(False)
-        self.show_clouds.blockSignals(False)
-        self._set_clouds_visible(False, render=False)
         self.show_mesh(mesh, name=name, texture=image, render=False)
         # the first frame of the new mesh (texture and vertex upload) in the next turn of the
         # event loop, so that neither turn holds the window for long

@@ -173,7 +173,10 @@ def test_cli_scan_process_stitch_mesh_export(tmp_path, capsys):
     # The rig's brightest background is white_level * albedo * (1/2 + ambient) = 0.8 * 0.8 *
     # 0.52 = 0.333 of full scale (a frontal surface), so the gain to 0.95 is at least 2.85.
     info = json.loads((s / "model" / "mesh.json").read_text())
-    assert info["colour_gain"] >= 0.95 / 0.333 - 0.05  # 0.05: the camera's noise at the top
+    # 0.05 of gain is 0.006 of full scale on the 99th percentile: 3 sigma of one pixel's
+    # background (6660 e: shot noise 82 e per frame, 41 e over the 4 steps = 0.002 of the
+    # 20000 e full well), before the blend averages neighbouring points and views.
+    assert info["colour_gain"] >= 0.95 / 0.333 - 0.05
     assert f"colour gain {info['colour_gain']:.2f}" in capsys.readouterr().out
     capsys.readouterr()
     for fmt in ("stl", "step"):

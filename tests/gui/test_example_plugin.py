@@ -14,21 +14,14 @@ it, checking the mask against the plugin's documented rule.
 
 from __future__ import annotations
 
-import os
-
-import pytest
-
-if not os.environ.get("DISPLAY") and not os.environ.get("WAYLAND_DISPLAY"):
-    pytest.skip("the GUI tests need a display (scripts/test.sh starts Xvfb)",
-                allow_module_level=True)
-pytest.importorskip("PySide6", reason="the GUI tests need PySide6 (the gui extra)")
-pytest.importorskip("pytestqt", reason="the GUI tests need pytest-qt (the test extra)")
-
 import json
+import os
 import shutil
 import subprocess
 import sys
 from pathlib import Path
+
+import pytest
 
 PLUGIN_SRC = Path(__file__).resolve().parents[2] / "examples" / "fringescan-example-plugin"
 NODE = "example.relative_modulation_mask"

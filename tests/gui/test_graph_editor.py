@@ -2,30 +2,15 @@
 
 from __future__ import annotations
 
-import os
-
-import pytest
-
-if not os.environ.get("DISPLAY") and not os.environ.get("WAYLAND_DISPLAY"):
-    pytest.skip("the GUI tests need a display (scripts/test.sh starts Xvfb)",
-                allow_module_level=True)
-pytest.importorskip("PySide6", reason="the GUI tests need PySide6 (the gui extra)")
-pytest.importorskip("pytestqt", reason="the GUI tests need pytest-qt (the test extra)")
-
 import json
 import time
-from pathlib import Path
 
 import numpy as np
+import pytest
 from PySide6.QtCore import Qt
 
 from fringescan.plugins.graph import Graph, Node, Param, Port
 from fringescan.plugins.registry import Registry
-
-# Screenshots of the main states land in out/screenshots (git-ignored) on every run;
-# docs/screenshots holds the copies the README shows (refresh them from there).
-SHOTS = Path(os.environ.get("FRINGESCAN_SCREENSHOTS",
-                            Path(__file__).resolve().parents[2] / "out" / "screenshots"))
 
 
 class SlowNode(Node):
@@ -93,7 +78,7 @@ def test_the_default_registry_is_what_the_palette_shows(qtbot):
     assert "source.session_view" in ed.palette_types()
 
 
-def test_edit_refuse_undo_redo_save_reload(editor, qtbot, tmp_path):
+def test_edit_refuse_undo_redo_save_reload(editor, qtbot, tmp_path, shots):
     # add a node from the palette as a user does (double-click)
     item = editor.palette_item("phase.phase_set")
     editor.palette.itemDoubleClicked.emit(item, 0)
@@ -166,8 +151,7 @@ def test_edit_refuse_undo_redo_save_reload(editor, qtbot, tmp_path):
     assert other.document() == editor.document()
     other.undo_stack.undo()  # loading is an edit too
     assert other.graph.node_ids == []
-    SHOTS.mkdir(parents=True, exist_ok=True)
-    editor.grab().save(str(SHOTS / "graph_editor.png"))
+    editor.grab().save(str(shots / "graph_editor.png"))
 
 
 def test_links_drawn_with_the_mouse(editor, qtbot):

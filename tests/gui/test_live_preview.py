@@ -14,20 +14,9 @@ from __future__ import annotations
 
 import os
 
+import numpy as np
 import pytest
 
-if not os.environ.get("DISPLAY") and not os.environ.get("WAYLAND_DISPLAY"):
-    pytest.skip("the GUI tests need a display (scripts/test.sh starts Xvfb)",
-                allow_module_level=True)
-pytest.importorskip("PySide6", reason="the GUI tests need PySide6 (the gui extra)")
-pytest.importorskip("pytestqt", reason="the GUI tests need pytest-qt (the test extra)")
-
-from pathlib import Path
-
-import numpy as np
-
-SHOTS = Path(os.environ.get("FRINGESCAN_SCREENSHOTS",
-                            Path(__file__).resolve().parents[2] / "out" / "screenshots"))
 # Generous for a first frame: spawn + imports + open3d + mesh + ray casting (~3 s idle),
 # on a 2-core machine shared with other work.
 START_MS = 60000
@@ -126,7 +115,7 @@ def preview(qtbot):
     w.stop()
 
 
-def test_live_preview_exposure_pattern_angle_while_running(qtbot, preview, truth):
+def test_live_preview_exposure_pattern_angle_while_running(qtbot, preview, truth, shots):
     from fringescan.devices.virtual import available_meshes
 
     assert [preview.object.itemText(i) for i in range(preview.object.count())] \
@@ -166,9 +155,8 @@ def test_live_preview_exposure_pattern_angle_while_running(qtbot, preview, truth
     assert red == sat.tolist() and sat[-1]  # the top-code bin, drawn red
     assert counts[sat].sum() >= np.count_nonzero(frame == 2**14 - 1)
     assert "saturated" in preview.hist.note and "saturated" in preview.saturation_label.text()
-    SHOTS.mkdir(parents=True, exist_ok=True)
     qtbot.wait(50)
-    assert preview.grab().save(os.fspath(SHOTS / "live_preview.png"), "PNG")
+    assert preview.grab().save(os.fspath(shots / "live_preview.png"), "PNG")
 
     # -- black at 10 ms: ambient light only, F rho ambient = 256 e = 209.7 codes everywhere
     preview.set_exposure(10.0)

@@ -11,21 +11,9 @@ from __future__ import annotations
 
 import os
 
-import pytest
-
-if not os.environ.get("DISPLAY") and not os.environ.get("WAYLAND_DISPLAY"):
-    pytest.skip("the GUI tests need a display (scripts/test.sh starts Xvfb)",
-                allow_module_level=True)
-pytest.importorskip("PySide6", reason="the GUI tests need PySide6 (the gui extra)")
-pytest.importorskip("pytestqt", reason="the GUI tests need pytest-qt (the test extra)")
-
-from pathlib import Path
-
 import numpy as np
+import pytest
 from PySide6.QtWidgets import QApplication, QHBoxLayout, QWidget
-
-SHOTS = Path(os.environ.get("FRINGESCAN_SCREENSHOTS",
-                            Path(__file__).resolve().parents[2] / "out" / "screenshots"))
 
 R = 50.0
 CENTRE = np.array([0.0, 0.0, 1100.0])
@@ -81,7 +69,7 @@ def _check_circle(sec, n, d, delta, e):
     assert len(lines) == 1 and np.array_equal(lines[0][0], lines[0][-1])
 
 
-def test_mesh_sphere_section_profile_and_actors(scene, qtbot):
+def test_mesh_sphere_section_profile_and_actors(scene, qtbot, shots):
     box, vp, tool = scene
     sphere = _sphere_mesh()
     vp.show_mesh(sphere, name="sphere")
@@ -154,11 +142,10 @@ def test_mesh_sphere_section_profile_and_actors(scene, qtbot):
     # the screenshot: a cut across the upper half (y down), seen from above at an angle
     tool.set_plane("y", -20.0)
     _check_circle(tool.section(), np.array([0.0, 1, 0]), -20.0, delta, e)
-    SHOTS.mkdir(parents=True, exist_ok=True)
     vp.plotter.render()
     QApplication.processEvents()
-    box.grab().save(os.fspath(SHOTS / "section.png"), "PNG")
-    assert (SHOTS / "section.png").stat().st_size > 10000
+    box.grab().save(os.fspath(shots / "section.png"), "PNG")
+    assert (shots / "section.png").stat().st_size > 10000
 
     tool.set_enabled(False)
     assert "section" not in vp.plotter.renderer.actors

@@ -6,16 +6,6 @@ and the longest event-loop stall during a capture, measured with a 10 ms timer.
 
 from __future__ import annotations
 
-import os
-
-import pytest
-
-if not os.environ.get("DISPLAY") and not os.environ.get("WAYLAND_DISPLAY"):
-    pytest.skip("the GUI tests need a display (scripts/test.sh starts Xvfb)",
-                allow_module_level=True)
-pytest.importorskip("PySide6", reason="the GUI tests need PySide6 (the gui extra)")
-pytest.importorskip("pytestqt", reason="the GUI tests need pytest-qt (the test extra)")
-
 import json
 import subprocess
 import sys
@@ -25,12 +15,8 @@ import traceback
 from pathlib import Path
 
 import numpy as np
+import pytest
 from PySide6.QtCore import QSettings, QTimer
-
-# Screenshots of the main states land in out/screenshots (git-ignored) on every run;
-# docs/screenshots holds the copies the README shows (refresh them from there).
-SHOTS = Path(os.environ.get("FRINGESCAN_SCREENSHOTS",
-                            Path(__file__).resolve().parents[2] / "out" / "screenshots"))
 
 
 class StallMeter:
@@ -144,7 +130,7 @@ N_VIEWS = 12  # the thesis's sculpture protocol: a view every 30 degrees
 
 
 @pytest.mark.slow
-def test_turntable_session_to_textured_mesh_export_and_reopen(window, qtbot, tmp_path,
+def test_turntable_session_to_textured_mesh_export_and_reopen(window, qtbot, tmp_path, shots,
                                                                settings):
     """A user's session: 12 views x 30 deg of the bunny on the virtual rig, captured,
     processed with the default graph, stitched and meshed from the session panel, the
@@ -172,9 +158,8 @@ def test_turntable_session_to_textured_mesh_export_and_reopen(window, qtbot, tmp
     w.images.frame.setValue(0)  # the white frame
     assert w.images.current is not None and w.images.current.shape == (1024, 1280)
     assert w.images.saturated == 0.0
-    SHOTS.mkdir(parents=True, exist_ok=True)
     w.images.frame.setValue(8)  # a 128 px fringe of the captured view, with its histogram
-    w.screenshot(SHOTS / "session.png")
+    w.screenshot(shots / "session.png")
     w.tabs.setCurrentIndex(0)
 
     meter = StallMeter()
@@ -206,8 +191,8 @@ def test_turntable_session_to_textured_mesh_export_and_reopen(window, qtbot, tmp
     assert text.startswith("view_000: x ") and "intensity" in text
     w.viewport.set_standard_view("isometric")
     w.viewport.reset_view()
-    w.viewport.screenshot(SHOTS / "viewport.png")
-    w.screenshot(SHOTS / "window_viewport.png")
+    w.viewport.screenshot(shots / "viewport.png")
+    w.screenshot(shots / "window_viewport.png")
 
     # maps of the processed view, a profile and its spectrum
     w.tabs.setCurrentIndex(1)
@@ -237,7 +222,7 @@ def test_turntable_session_to_textured_mesh_export_and_reopen(window, qtbot, tmp
     bin_width = f[1]  # 1 / n: the spectrum's resolution
     peak = f[1 + int(np.argmax(a[1:]))]
     assert lo - bin_width <= peak <= hi + bin_width, (peak, lo, hi)
-    w.screenshot(SHOTS / "images.png")
+    w.screenshot(shots / "images.png")
     # the default graph, run from the editor's button on the open session's selected view
     w.tabs.setCurrentIndex(2)
     meter = StallMeter()
@@ -262,7 +247,7 @@ def test_turntable_session_to_textured_mesh_export_and_reopen(window, qtbot, tmp
     # (PLY coordinates are float32: 1e-3 mm at 1100 mm)
     assert np.allclose(shown_pts, ply_pts, atol=1e-3)
     w.editor.fit_view()
-    w.screenshot(SHOTS / "window_graph.png")
+    w.screenshot(shots / "window_graph.png")
     w.viewport.remove("graph_result")
 
     # stitch + mesh from the panel: the textured mesh in the viewport
@@ -292,7 +277,7 @@ def test_turntable_session_to_textured_mesh_export_and_reopen(window, qtbot, tmp
     _check_model_against_the_rig(model, w.viewport._mesh_style["model"]["texture"], session)
     w.viewport.set_standard_view("isometric")
     w.viewport.reset_view()
-    w.viewport.screenshot(SHOTS / "viewport_model.png")
+    w.viewport.screenshot(shots / "viewport_model.png")
     # a vertical cut through the middle of the model: it crosses the closed surface, so the
     # section chains into at least one closed profile no wider than the model itself
     lo, hi = np.asarray(model.bounds).reshape(3, 2).T
@@ -309,7 +294,7 @@ def test_turntable_session_to_textured_mesh_export_and_reopen(window, qtbot, tmp
     assert "section" in w.viewport.plotter.renderer.actors
     assert "section" not in w.viewport.actor_names()
     w.viewport.set_standard_view("side")
-    w.screenshot(SHOTS / "window_model.png")
+    w.screenshot(shots / "window_model.png")
     tool.set_enabled(False)
 
     # export the mesh as a user would: STL for CAD, OBJ with its texture
@@ -457,7 +442,7 @@ def test_worker_process_that_cannot_start_is_reported(window, qtbot, tmp_path, m
     assert "Cannot allocate memory" in panel.status.text()
     assert panel.capture_button.isEnabled() and not panel.cancel_button.isEnabled()
 
-def test_viewport_shows_meshes_with_scalars_and_texture(window):
+def test_viewport_shows_meshes_with_scalars_and_texture(window, shots):
     import pyvista as pv
 
     vp = window.viewport
@@ -486,7 +471,7 @@ def test_viewport_shows_meshes_with_scalars_and_texture(window):
     with pytest.raises(ValueError, match="texture coordinates"):
         vp.show_mesh(pv.PolyData(v), name="y", texture=np.dstack([checker] * 3))
     vp.reset_view()
-    vp.screenshot(SHOTS / "viewport_mesh.png")
+    vp.screenshot(shots / "viewport_mesh.png")
     vp.remove("deviation_mesh")
     assert vp.actor_names() == ["textured_bunny"]
 
