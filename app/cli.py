@@ -47,112 +47,136 @@ def _fail(msg: str) -> int:
 
 
 # --------------------------------------------------------------------------- scan
-def cmd_scan(args: argparse.Namespace) -> int:
+def _console_ask(message: str) -> bool:
+    if not sys.stdin or not sys.stdin.isatty():
+        raise OSError(f"{message}: standard input is not a terminal to confirm on")
+    return input(f"{message} (Enter to go on, q to stop): ").strip().lower() not in ("q", "quit")
+
+
+def session_rig_spec(session, rig_file: str | None = None) -> tuple[dict, Path | None]:
+    """The rig that captured a session (to resume or rescan it), or ``rig_file`` if given.
+
+    Sessions from before rig files (``device.kind == "virtual-rig"`` without a
+    ``rig`` entry) get the virtual rig they were captured on.
+    """
+    from fringescan.devices.rig import load_rig_file, virtual_rig_spec
+
+    if rig_file is not None:
+        return load_rig_file(rig_file), Path(rig_file)
+    dev = session.manifest.get("device", {})
+    if "rig" in dev:
+        path = dev.get("rig_file")
+        return dev["rig"], (Path(path) if path else None)
+    if dev.get("kind") == "virtual-rig":
+        return virtual_rig_spec(dev["object"], int(dev["seed"]), dev.get("config")), None
+    raise ValueError(f"{session.root} does not say which rig captured it; resume it with "
+                     "--rig RIG_FILE")
+
+
+def session_calibration(rig):
+    """The calibration a new session starts with: the rig file's, else the scene's truth.
+
+    Raises
+    ------
+    ValueError
+        A real rig without a calibration file (with the command that makes one).
+    """
     import numpy as np
 
-    from fringescan.devices.virtual import RigConfig, VirtualRig, available_meshes
+    from fringescan.processing.session import Calibration, load_calibration
+
+    if rig.calibration_path is not None:
+        return load_calibration(rig.calibration_path)
+    if rig.scene is not None:
+        cfg = rig.scene.config
+        return Calibration(rig.scene.camera_model(), rig.scene.projector_model(),
+                           turntable_axis_point=np.asarray(cfg.turntable_axis_point_mm),
+                           turntable_axis_direction=np.asarray(cfg.turntable_axis_direction),
+                           source="virtual rig: true parameters")
+    raise ValueError("the rig file names no calibration: capture board poses with "
+                     "`fringescan calibrate capture --rig RIG OUT`, calibrate them with "
+                     "`fringescan calibrate procam ... --output rig.yml`, and add "
+                     "'calibration: rig.yml' to the rig file")
+
+
+def cmd_scan(args: argparse.Namespace) -> int:
+    from fringescan.devices.capture import capture_session
+    from fringescan.devices.rig import build_rig, load_rig_file, virtual_rig_spec
+    from fringescan.devices.virtual import available_meshes
     from fringescan.processing.patterns import get_protocol
-    from fringescan.processing.session import Calibration, Session, SessionError
+    from fringescan.processing.progress import Cancelled
+    from fringescan.processing.session import Session, SessionError
 
     out = Path(args.output)
     if args.rescan is not None:
         args.resume = True
     if args.resume:
         session = Session.open(out)
-        dev = session.manifest.get("device", {})
-        if dev.get("kind") != "virtual-rig":
-            return _fail(f"{out} was not captured on the virtual rig; cannot resume it here")
-        obj, seed = dev["object"], int(dev["seed"])
-        config = RigConfig.from_dict(dev["config"])
+        spec, rig_path = session_rig_spec(session, args.rig)
         protocol = session.protocol
-        if args.rescan is not None:
-            removed = session.discard_view(args.rescan)
-            print(f"rescanning view {args.rescan} of {out} ({removed} old frames removed)")
-        print(f"resuming {out}: {len(session.missing_frames())} frames missing")
     else:
-        if args.object not in available_meshes() and not Path(args.object).is_file():
-            return _fail(f"unknown object '{args.object}': use one of {available_meshes()} "
-                         "or a path to a mesh file (mm)")
+        protocol = get_protocol(args.protocol)
         if args.views < 1:
             return _fail("--views must be at least 1")
-        obj, seed = args.object, args.seed
-        config = RigConfig()
-        protocol = get_protocol(args.protocol)
-        # The virtual projector shows the protocol's gray levels (Table 4.1 bit depth).
-        config = RigConfig(projector_bits=protocol.bit_depth,
-                           projector_gamma=1.0 if args.gamma is None else args.gamma)
-    rig = VirtualRig(mesh=obj, config=config, rng=seed)
-    if not args.resume:
-        calib = Calibration(rig.camera_model(), rig.projector_model(),
-                            turntable_axis_point=np.asarray(config.turntable_axis_point_mm),
-                            turntable_axis_direction=np.asarray(config.turntable_axis_direction),
-                            source="virtual rig: true parameters")
-        angles = [i * args.step_deg for i in range(args.views)]
-        try:
-            session = Session.create(
-                out, protocol=protocol, calibration=calib, angles_deg=angles,
-                camera_bit_depth=config.camera_bits, reference=args.reference_plane,
-                device={"kind": "virtual-rig", "object": obj, "seed": seed,
-                        "config": config.to_dict()})
-        except SessionError as exc:
-            return _fail(str(exc))
-        if args.reference_plane:
-            # Eq. 2.5 needs L, D and f0; on the virtual rig they are known exactly.
-            session.manifest["reference_plane"] = rig.reference_plane_parameters(
-                float(protocol.periods_px[-1]))
-            session.save_manifest()
+        if args.rig:
+            spec, rig_path = load_rig_file(args.rig), Path(args.rig)
+        else:
+            if args.object not in available_meshes() and not Path(args.object).is_file():
+                return _fail(f"unknown object '{args.object}': use one of {available_meshes()} "
+                             "or a path to a mesh file (mm)")
+            # The virtual projector shows the protocol's gray levels (Table 4.1 bit depth).
+            config = {"projector_bits": protocol.bit_depth,
+                      "projector_gamma": 1.0 if args.gamma is None else args.gamma}
+            spec, rig_path = virtual_rig_spec(args.object, args.seed, config,
+                                              turntable=args.turntable), None
+    from fringescan.devices.manual import console_prompt
 
-    views = [("view", v["index"], v["angle_deg"]) for v in session.views]
-    if "reference" in session.manifest:
-        views.append(("reference", "reference", 0.0))
-    specs = protocol.frames()
-    total = sum(1 for _, vid, _ in views for i in range(len(specs))
-                if not session.frame_done(vid, i))
-    turntable = None
-    if args.turntable == "manual":
-        from fringescan.devices.manual import ManualTurntable
-
-        turntable = ManualTurntable(config.turntable_axis_point_mm,
-                                    config.turntable_axis_direction)
-        turntable.open()
+    rig = build_rig(spec, path=rig_path, prompt=console_prompt)
     bar = TqdmProgress(f"scan {out.name}", disable=args.quiet)
-    done = 0
     t0 = time.time()
-    size = rig.projector_model().size
+    report = None
     try:
-        for kind, vid, angle in views:
-            if all(session.frame_done(vid, i) for i in range(len(specs))):
-                continue
-            if kind == "reference":
-                rig_ref = VirtualRig(mesh="plane", config=config, rng=seed)
-                target = rig_ref
+        with rig:
+            if not args.resume:
+                calib = session_calibration(rig)
+                if tuple(calib.camera.size) != tuple(rig.camera.resolution):
+                    return _fail(f"the calibration is for a {calib.camera.size[0]}x"
+                                 f"{calib.camera.size[1]} camera but the rig's camera is "
+                                 f"{rig.camera.resolution[0]}x{rig.camera.resolution[1]}")
+                angles = [i * args.step_deg for i in range(args.views)]
+                try:
+                    session = Session.create(
+                        out, protocol=protocol, calibration=calib, angles_deg=angles,
+                        camera_bit_depth=rig.camera.bit_depth, reference=args.reference_plane,
+                        device=rig.describe())
+                except SessionError as exc:
+                    return _fail(str(exc))
+                if args.reference_plane and rig.scene is not None:
+                    # Eq. 2.5 needs L, D and f0; on the virtual rig they are known exactly.
+                    session.manifest["reference_plane"] = rig.scene.reference_plane_parameters(
+                        float(protocol.periods_px[-1]))
+                    session.save_manifest()
             else:
-                if turntable is not None:  # the user turns the object and confirms
-                    turntable.rotate_to(float(angle))
-                rig.set_turntable(float(angle))
-                target = rig
-            for i, spec in enumerate(specs):
-                if session.frame_done(vid, i):
-                    continue
-                # A per-frame seed makes a resumed capture identical to an uninterrupted one;
-                # a rescan is a new capture (its count enters the seed).
-                key = [seed, 0 if vid == "reference" else vid + 1, i]
-                rescans = session._view(vid).get("rescans", 0)
-                target.rng = np.random.default_rng(key + [rescans] if rescans else key)
-                image = target.render(protocol.pattern(spec, size=size))
-                session.write_frame(vid, i, image, {"exposure_ms": protocol.timing().exposure_ms})
-                done += 1
-                bar.update(done / max(total, 1), f"view {vid} frame {i + 1}/{len(specs)}")
-            session.mark_view_complete(vid)
-    except KeyboardInterrupt:
+                if args.rescan is not None:
+                    removed = session.discard_view(args.rescan)
+                    print(f"rescanning view {args.rescan} of {out} ({removed} old frames "
+                          "removed)")
+                print(f"resuming {out}: {len(session.missing_frames())} frames missing")
+            report = capture_session(session, rig, protocol=protocol, progress=bar,
+                                     ask=_console_ask)
+    except (KeyboardInterrupt, Cancelled):
         bar.close()
-        print(f"\ninterrupted: {done} frames written and kept; "
+        print(f"\ninterrupted: the frames written so far are kept; "
               f"continue with: fringescan scan {out} --resume", file=sys.stderr)
         return 130
     bar.close()
-    session.save_manifest()
-    print(f"captured {done} frames in {time.time() - t0:.1f} s into {out} "
-          f"({len(session.views)} views x {len(specs)} frames, protocol '{protocol.name}')")
+    for w in report.warnings:
+        print(f"warning: {w}", file=sys.stderr)
+    print(f"captured {report.frames} frames in {time.time() - t0:.1f} s into {out} "
+          f"({len(session.views)} views x {protocol.n_frames} frames, protocol "
+          f"'{protocol.name}', rig '{rig.name}')")
+    if report.frames:
+        print(f"capture loop: {report.summary()}")
     return 0
 
 
@@ -321,15 +345,19 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--version", action="version", version=_version())
     sub = ap.add_subparsers(dest="command", metavar="COMMAND")
 
-    s = sub.add_parser("scan", help="capture a session on the virtual rig (turntable views)",
-                       description="Capture fringe images of an object on a turntable with the "
-                                   "built-in virtual rig (a pinhole camera 1280x1024 14-bit and a "
-                                   "1920x1080 projector, baseline 600 mm at about 1.1 m) into a "
-                                   "session folder.")
+    s = sub.add_parser("scan", help="capture a session (turntable views) with a rig or the "
+                                    "virtual rig",
+                       description="Capture fringe images of an object on a turntable into a "
+                                   "session folder, with the devices of a rig file (--rig) or "
+                                   "the built-in virtual rig (a pinhole camera 1280x1024 14-bit "
+                                   "and a 1920x1080 projector, baseline 600 mm at about 1.1 m).")
     s.add_argument("output", help="session folder to create (or to resume with --resume)")
+    s.add_argument("--rig", default=None, metavar="RIG_FILE",
+                   help="rig file (YAML/JSON: camera, projector, turntable, calibration; see "
+                        "the README and examples/rigs/); default: the virtual rig")
     s.add_argument("--object", default="bunny",
-                   help="built-in mesh (bunny, plane, sphere, cylinder, step_gauge) or a mesh file "
-                        "in millimetres (default: bunny)")
+                   help="virtual rig only: built-in mesh (bunny, plane, sphere, cylinder, "
+                        "step_gauge, dome) or a mesh file in millimetres (default: bunny)")
     s.add_argument("--views", type=int, default=12,
                    help="number of turntable views (default: 12, the thesis's sculpture)")
     s.add_argument("--step-deg", type=float, default=30.0,
@@ -339,8 +367,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "thesis-sculpture, 16 steps at 2048 and 512...4 px, 146 frames a view; "
                         "'demo' is 4 steps at 2048/128/16 px, 14 frames)")
     s.add_argument("--turntable", choices=("virtual", "manual"), default="virtual",
-                   help="virtual: the rig turns the object; manual: you are asked to turn it "
-                        "and confirm before each view (default: virtual)")
+                   help="virtual rig only: virtual turns the object; manual: you are asked to "
+                        "turn it and confirm before each view (default: virtual)")
     s.add_argument("--gamma", type=float, default=None,
                    help="projector gamma of the virtual projector (default: 1.0, linear)")
     s.add_argument("--reference-plane", action="store_true",
@@ -382,8 +410,9 @@ def build_parser() -> argparse.ArgumentParser:
     pr = sub.add_parser("protocols", help="list the built-in pattern protocols")
     pr.set_defaults(func=cmd_protocols)
 
-    from fringescan.app import cli_calibrate, cli_gui, cli_stitch
+    from fringescan.app import cli_calibrate, cli_devices, cli_gui, cli_stitch
 
+    cli_devices.add_commands(sub)
     cli_calibrate.add_commands(sub)
     cli_stitch.add_commands(sub)
     cli_gui.add_commands(sub)

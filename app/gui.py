@@ -208,8 +208,9 @@ class MainWindow(QMainWindow):
         self.viewport.show_model(path)
 
     def _start_live(self, obj: str, exposure_ms: float) -> None:
-        """Show the live camera image of the virtual rig (the session's object and exposure)."""
+        """Show the live camera image of the session panel's rig (its object and exposure)."""
         self.tabs.setCurrentWidget(self.live)
+        self.live.set_rig_file(self.session_panel.rig_file())
         if self.live.is_running:
             self.live.set_object(obj)
             self.live.set_exposure(exposure_ms)

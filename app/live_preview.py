@@ -246,6 +246,14 @@ def _preview_main(config: dict, shared: _SharedSettings, conn: Any, stop: Any) -
         except (BrokenPipeError, EOFError, OSError):  # the parent is gone
             return False
 
+    if "rig_file" in config:
+        try:
+            _rig_preview(config["rig_file"], shared, send, stop, parent)
+        except Exception as exc:  # reported to the window, never lost in the child
+            send(("error", f"{type(exc).__name__}: {exc}"))
+        finally:
+            conn.close()
+        return
     try:
         from fringescan.devices.virtual import RigConfig, VirtualRig
 
@@ -304,6 +312,52 @@ def _preview_main(config: dict, shared: _SharedSettings, conn: Any, stop: Any) -
         conn.close()
 
 
+def _rig_preview(rig_file: str, shared: _SharedSettings, send: Any, stop: Any,
+                 parent: Any) -> None:
+    """The preview loop for a rig file's camera: the projector shows the chosen pattern,
+    the turntable (if any) goes to the chosen angle, the camera's frames stream back."""
+    from fringescan.devices.rig import build_rig, load_rig_file
+
+    send(("status", f"opening the rig {os.path.basename(rig_file)}"))
+    rig = build_rig(load_rig_file(rig_file), path=rig_file)
+    with rig:
+        cam, proj, tt = rig.camera, rig.projector, rig.turntable
+        send(("status", f"camera {cam.driver_name} {cam.resolution[0]}x{cam.resolution[1]} "
+                        f"{cam.bit_depth}-bit, projector {proj.driver_name}"))
+        key, angle, seq, last_sent = None, None, 0, None
+        while not stop.is_set():
+            if parent is not None and not parent.is_alive():
+                break
+            t0 = time.perf_counter()
+            s = shared.read()
+            k = (s.pattern, s.period_px, s.step, s.n_steps)
+            if k != key:
+                proj.show(preview_pattern(s.pattern, proj.resolution, period_px=s.period_px,
+                                          step=s.step, n_steps=s.n_steps))
+                time.sleep(proj.latency_ms / 1000.0)
+                cam.flush()
+                key = k
+            # A manual turntable would ask at every change: the user turns it by hand here.
+            if tt is not None and tt.driver_name != "manual" and s.angle_deg != angle:
+                tt.rotate_to(s.angle_deg)
+                angle = s.angle_deg
+            if cam.exposure_ms != s.exposure_ms:
+                cam.exposure_ms = s.exposure_ms
+            frame = cam.grab().image
+            t1 = time.perf_counter()
+            meta = {"seq": seq, "object": rig.name, "exposure_ms": cam.exposure_ms,
+                    "pattern": s.pattern, "period_px": s.period_px, "step": s.step,
+                    "n_steps": s.n_steps, "angle_deg": tt.angle_deg if tt else 0.0,
+                    "bit_depth": cam.bit_depth, "render_ms": 1000 * (t1 - t0),
+                    "frame_interval_ms": None if last_sent is None else 1000 * (t1 - last_sent)}
+            if not send(("frame", frame, meta)):
+                break
+            last_sent, seq = t1, seq + 1
+            rest = 1.0 / s.max_fps - (time.perf_counter() - t0)
+            if rest > 0:
+                stop.wait(rest)
+
+
 # --------------------------------------------------------------------------- the relay thread
 class PreviewWorker(QThread):
     """Runs the preview process and relays its newest frame to the GUI thread.
@@ -313,7 +367,9 @@ class PreviewWorker(QThread):
     settings : PreviewSettings
         Initial settings (change them with :meth:`update_settings` while it runs).
     config : dict, optional
-        ``RigConfig.to_dict()`` of the virtual rig (default ``RigConfig()``).
+        ``RigConfig.to_dict()`` of the virtual rig (default ``RigConfig()``), or
+        ``{"rig_file": PATH}`` to stream a rig file's camera (a real one, or an
+        emulator fed by the rig's scene) while its projector shows the pattern.
 
     Signals
     -------
@@ -448,6 +504,9 @@ class LivePreview(QWidget):
         from fringescan.devices.virtual import RigConfig, available_meshes
 
         self.config = RigConfig() if config is None else config
+        #: A rig file whose camera (and projector, turntable) the preview uses; None: the
+        #: virtual rig of ``config``.
+        self.rig_file: str | None = None
         self._worker: PreviewWorker | None = None
         self._last_process: Any = None
         self._watched: QObject | None = None
@@ -580,6 +639,22 @@ class LivePreview(QWidget):
         """Turntable angle in degrees."""
         self.angle.setValue(float(angle_deg))
 
+    def set_rig_file(self, path: str | None) -> None:
+        """Preview a rig file's camera (None: the virtual rig); restarts a running preview."""
+        path = None if not path else os.fspath(path)
+        if path == self.rig_file:
+            return
+        running = self.is_running
+        if running:
+            self.stop(wait=True)
+        self.rig_file = path
+        self.object.setEnabled(path is None)
+        self.object.setToolTip("built-in mesh of the virtual rig, or a mesh file in mm "
+                               "(press Enter)" if path is None else
+                               f"the rig file {os.path.basename(path)} decides what is seen")
+        if running:
+            self.start()
+
     def set_object(self, name: str) -> None:
         """Object of the virtual rig (a built-in mesh name or a mesh file)."""
         self.object.setCurrentText(name)
@@ -649,7 +724,8 @@ class LivePreview(QWidget):
         except ValueError as exc:
             self._say(str(exc), error=True)
             return False
-        w = PreviewWorker(settings, self.config.to_dict(), self)
+        config = {"rig_file": self.rig_file} if self.rig_file else self.config.to_dict()
+        w = PreviewWorker(settings, config, self)
         # partial, not sender(): a late signal of a stopped worker is recognised as such
         w.frame_ready.connect(functools.partial(self._on_frame, w))
         w.status.connect(self._say)

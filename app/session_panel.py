@@ -43,7 +43,7 @@ from PySide6.QtWidgets import (
 )
 
 from fringescan.app.widgets import exposure_spin_box
-from fringescan.processing.progress import Progress, SubProgress, check_cancelled, ensure_progress
+from fringescan.processing.progress import Progress, SubProgress, ensure_progress
 
 __all__ = [
     "CaptureSettings",
@@ -56,6 +56,10 @@ __all__ = [
     "process_views",
     "view_states",
 ]
+
+VIRTUAL_RIG_TEXT = "virtual rig (1280x1024 14-bit camera, 1920x1080 projector)"
+CHOOSE_RIG_TEXT = "rig file..."
+NEW_RIG_TEXT = "new rig from the detected devices..."
 
 STATE_COLOURS = {"missing": "#707070", "captured": "#3a78c8", "processed": "#3aa050",
                  "flagged": "#e08a20", "busy": "#e0d040"}
@@ -81,6 +85,9 @@ class CaptureSettings:
         Turntable rotation between views, degrees (the thesis: 30).
     seed : int
         Noise seed.
+    rig : str or None
+        A rig file (real devices or an emulated rig); None: the virtual rig
+        (``object``, ``exposure_ms`` and ``seed`` apply to it).
 
     Examples
     --------
@@ -98,6 +105,7 @@ class CaptureSettings:
     views: int = 12
     step_deg: float = 30.0
     seed: int = 0
+    rig: str | None = None
 
     def to_dict(self) -> dict:
         """Plain-JSON form."""
@@ -168,13 +176,17 @@ def capture_views(session_path: str | os.PathLike, settings: CaptureSettings,
                   progress: Progress | None = None, views: list[int] | None = None,
                   rescan: bool = False,
                   on_view: Callable[[int, str], None] | None = None) -> list[int]:
-    """Capture turntable views on the virtual rig into a session folder (as ``fringescan scan``).
+    """Capture turntable views into a session folder (as ``fringescan scan``).
+
+    The rig is ``settings.rig`` (a rig file) or the virtual rig; the frames go
+    through the same capture loop as the command line's
+    (:func:`fringescan.devices.capture.capture_session`).
 
     Parameters
     ----------
     session_path : path
         Session folder; created with ``settings`` when it holds no session, else
-        opened (its own device settings are then used, as ``scan --resume``).
+        opened (the rig that captured it is used again, as ``scan --resume``).
     settings : CaptureSettings
     progress : Progress, optional
         ``update(fraction, "view i frame k/n")``; cancellation is checked before each frame.
@@ -195,81 +207,68 @@ def capture_views(session_path: str | os.PathLike, settings: CaptureSettings,
     Cancelled
         When the progress object asks to stop; finished frames stay on disk.
     ValueError
-        Unknown object or protocol, or a session not captured on the virtual rig.
+        Unknown object or protocol, an invalid rig file, or a session whose rig is unknown.
     """
-    from fringescan.devices.virtual import RigConfig, VirtualRig, available_meshes
-    from fringescan.processing.session import MANIFEST, Calibration, Session
+    from fringescan.app.cli import session_calibration, session_rig_spec
+    from fringescan.devices.capture import capture_session
+    from fringescan.devices.rig import build_rig, load_rig_file, virtual_rig_spec
+    from fringescan.devices.virtual import available_meshes
+    from fringescan.processing.session import MANIFEST, Session
 
     progress = ensure_progress(progress)
     root = Path(session_path)
     if (root / MANIFEST).is_file():
         session = Session.open(root)
+        spec, rig_path = session_rig_spec(session)
         dev = session.manifest.get("device", {})
-        if dev.get("kind") != "virtual-rig":
-            raise ValueError(f"{root} was not captured on the virtual rig; it cannot be "
-                             "(re)captured here")
-        obj, seed = dev["object"], int(dev["seed"])
-        config = RigConfig.from_dict(dev["config"])
-        exposure = float(dev.get("exposure_ms", config.exposure_ms))
         protocol = session.protocol
+        if "rig" not in dev and "exposure_ms" in dev:  # sessions from before rig files
+            spec["camera"]["exposure_ms"] = float(dev["exposure_ms"])
     else:
-        if settings.object not in available_meshes() and not Path(settings.object).is_file():
-            raise ValueError(f"unknown object {settings.object!r}: use one of "
-                             f"{available_meshes()} or a mesh file (mm)")
         if settings.views < 1:
             raise ValueError(f"the number of views must be at least 1, got {settings.views}")
-        obj, seed = settings.object, int(settings.seed)
         protocol = settings.protocol_object()
-        config = RigConfig(projector_bits=protocol.bit_depth)
-        exposure = float(settings.exposure_ms)
         session = None
-    progress.update(0.0, "preparing the virtual rig")
-    rig = VirtualRig(mesh=obj, config=config, rng=seed)
-    if session is None:
-        calib = Calibration(rig.camera_model(), rig.projector_model(),
-                            turntable_axis_point=np.asarray(config.turntable_axis_point_mm),
-                            turntable_axis_direction=np.asarray(config.turntable_axis_direction),
-                            source="virtual rig: true parameters")
-        session = Session.create(
-            root, protocol=protocol, calibration=calib,
-            angles_deg=[i * float(settings.step_deg) for i in range(int(settings.views))],
-            camera_bit_depth=config.camera_bits,
-            device={"kind": "virtual-rig", "object": obj, "seed": seed,
-                    "config": config.to_dict(), "exposure_ms": exposure})
-    specs = protocol.frames()
-    if views is None:
-        views = [v for v in session.view_indices
-                 if rescan or not all(session.frame_done(v, i) for i in range(len(specs)))]
-    unknown = [v for v in views if v not in session.view_indices]
-    if unknown:
-        raise ValueError(f"views {unknown} are not in this session "
-                         f"(views: {session.view_indices})")
-    todo = [(v, i) for v in views for i in range(len(specs))
-            if rescan or not session.frame_done(v, i)]
-    size = rig.projector_model().size
-    done = 0
-    for v in views:
-        entry = session._view(v)
-        frames = [i for i in range(len(specs)) if rescan or not session.frame_done(v, i)]
+        if settings.rig:
+            spec, rig_path = load_rig_file(settings.rig), Path(settings.rig)
+        else:
+            if settings.object not in available_meshes() and not Path(settings.object).is_file():
+                raise ValueError(f"unknown object {settings.object!r}: use one of "
+                                 f"{available_meshes()} or a mesh file (mm)")
+            spec = virtual_rig_spec(settings.object, int(settings.seed),
+                                    {"projector_bits": protocol.bit_depth},
+                                    exposure_ms=float(settings.exposure_ms))
+            rig_path = None
+    progress.update(0.0, "opening the rig")
+    rig = build_rig(spec, path=rig_path)
+    with rig:
+        if session is None:
+            calib = session_calibration(rig)
+            session = Session.create(
+                root, protocol=protocol, calibration=calib,
+                angles_deg=[i * float(settings.step_deg) for i in range(int(settings.views))],
+                camera_bit_depth=rig.camera.bit_depth, device=rig.describe())
+        specs = protocol.frames()
+        if views is None:
+            views = [v for v in session.view_indices
+                     if rescan or not all(session.frame_done(v, i) for i in range(len(specs)))]
+        unknown = [v for v in views if v not in session.view_indices]
+        if unknown:
+            raise ValueError(f"views {unknown} are not in this session "
+                             f"(views: {session.view_indices})")
         if rescan:
-            for p in session.results_dir(v).glob("*"):
-                p.unlink()
-            entry.pop("results", None)
-            entry["status"] = "missing"
-        rig.set_turntable(float(entry["angle_deg"]))
-        for i in frames:
-            check_cancelled(progress)
-            # The same per-frame seed as `fringescan scan`: a rescan reproduces the frames.
-            rig.rng = np.random.default_rng([seed, v + 1, i])
-            image = rig.render(protocol.pattern(specs[i], size=size), exposure_ms=exposure)
-            session.write_frame(v, i, image, {"exposure_ms": exposure})
-            done += 1
-            progress.update(done / max(len(todo), 1), f"view {v} frame {i + 1}/{len(specs)}")
-        session.mark_view_complete(v)
-        if on_view is not None:
-            on_view(v, "captured")
-    session.save_manifest()
-    progress.update(1.0, f"captured {len(views)} views")
+            for v in views:
+                entry = session._view(v)
+                for p in session.results_dir(v).glob("*"):
+                    p.unlink()
+                entry.pop("results", None)
+                for i in range(len(specs)):
+                    if session.frame_done(v, i):
+                        session.frame_path(v, i).unlink()
+                entry["status"] = "missing"
+        report = capture_session(session, rig, protocol=protocol, views=list(views),
+                                 progress=progress, on_view=on_view)
+    progress.update(1.0, f"captured {len(views)} views: {report.summary()}")
     return list(views)
 
 
@@ -616,6 +615,8 @@ class SessionPanel(QWidget):
     busy_changed(bool)
     live_requested(str, float)
         The user asked for the live preview of this object at this exposure (ms).
+    rig_changed(str)
+        A rig file was chosen (its path), or the virtual rig (``""``).
     """
 
     session_changed = Signal(str)
@@ -626,6 +627,7 @@ class SessionPanel(QWidget):
     model_finished = Signal(object)
     export_finished = Signal(object)
     live_requested = Signal(str, float)
+    rig_changed = Signal(str)
     work_failed = Signal(str)
     busy_changed = Signal(bool)
 
@@ -642,7 +644,13 @@ class SessionPanel(QWidget):
         self.last_message = ""
 
         self.device = QComboBox()
-        self.device.addItem("virtual rig (1280x1024 14-bit camera, 1920x1080 projector)")
+        self.device.addItem(VIRTUAL_RIG_TEXT, None)
+        self.device.addItem(CHOOSE_RIG_TEXT, "choose")
+        self.device.addItem(NEW_RIG_TEXT, "new")
+        self.device.setToolTip("the virtual rig, or a rig file with your camera, projector and "
+                               "turntable (README: Scanning with your own hardware)")
+        self._device_index = 0
+        self.device.activated.connect(self._device_chosen)
         self.object = QComboBox()
         self.object.addItems(available_meshes())
         self.object.setEditable(True)
@@ -759,6 +767,62 @@ class SessionPanel(QWidget):
     def _bits_changed(self, bits: int) -> None:
         self.rate.setText(frame_rate_text(bits))
 
+    # ----------------------------------------------------------------- the rig
+    def rig_file(self) -> str | None:
+        """The rig file chosen in the device box (None: the virtual rig)."""
+        data = self.device.currentData()
+        return data if data not in (None, "choose", "new") else None
+
+    def set_rig_file(self, path: str | os.PathLike | None) -> None:
+        """Choose a rig file (validated: RigFileError if it is not one) or None."""
+        if path is None:
+            self.device.setCurrentIndex(0)
+            self._device_index = 0
+            self.object.setEnabled(True)
+            return
+        from fringescan.devices.rig import load_rig_file
+
+        path = os.fspath(path)
+        load_rig_file(path)
+        i = self.device.findData(path)
+        if i < 0:
+            i = self.device.count() - 2
+            self.device.insertItem(i, f"rig file: {Path(path).name}", path)
+            self.device.setItemData(i, path, Qt.ToolTipRole)
+        self.device.setCurrentIndex(i)
+        self._device_index = i
+        self.object.setEnabled(False)
+        self.rig_changed.emit(path)
+
+    def _device_chosen(self, index: int) -> None:
+        data = self.device.itemData(index)
+        if data == "choose":
+            name, _ = QFileDialog.getOpenFileName(self, "Rig file", "",
+                                                  "Rig files (*.yml *.yaml *.json)")
+            self._pick_rig(name)
+        elif data == "new":
+            from fringescan.app.rig_dialog import RigDialog
+
+            dlg = RigDialog(self)
+            if dlg.exec():
+                self._pick_rig(dlg.saved_path)
+            else:
+                self.device.setCurrentIndex(self._device_index)
+        else:
+            self._device_index = index
+            self.object.setEnabled(data is None)
+            self.rig_changed.emit(data or "")
+
+    def _pick_rig(self, path: str | None) -> None:
+        if not path:
+            self.device.setCurrentIndex(self._device_index)
+            return
+        try:
+            self.set_rig_file(path)
+        except ValueError as exc:
+            self.device.setCurrentIndex(self._device_index)
+            self._say(f"not a usable rig file: {exc}", error=True)
+
     def settings(self) -> CaptureSettings:
         """The settings shown."""
         return CaptureSettings(object=self.object.currentText(),
@@ -766,7 +830,8 @@ class SessionPanel(QWidget):
                                bit_depth=int(self.bits.value()),
                                exposure_ms=float(self.exposure.value()),
                                views=int(self.n_views.value()),
-                               step_deg=float(self.step.value()))
+                               step_deg=float(self.step.value()),
+                               rig=self.rig_file())
 
     def set_settings(self, s: CaptureSettings) -> None:
         """Show ``s`` (as saved in a project)."""
@@ -777,6 +842,11 @@ class SessionPanel(QWidget):
         self.exposure.setValue(float(s.exposure_ms))
         self.n_views.setValue(int(s.views))
         self.step.setValue(float(s.step_deg))
+        try:
+            self.set_rig_file(s.rig)
+        except ValueError as exc:  # a project whose rig file moved: say so, keep the rest
+            self.set_rig_file(None)
+            self._say(f"the project's rig file cannot be used: {exc}", error=True)
 
     def _browse(self) -> None:
         name = QFileDialog.getExistingDirectory(self, "Session folder")

@@ -24,7 +24,11 @@ import numpy as np
 
 __all__ = [
     "DeviceError",
+    "DeviceTimeout",
     "Frame",
+    "Setting",
+    "DetectedDevice",
+    "RigContext",
     "Device",
     "Camera",
     "Projector",
@@ -37,6 +41,157 @@ TRIGGER_MODES = ("software", "hardware", "free-run")
 
 class DeviceError(RuntimeError):
     """A device is in the wrong state (not open, closed) or failed."""
+
+
+class DeviceTimeout(DeviceError):
+    """A device did not answer within its timeout (a frame, a move, a presentation)."""
+
+
+_SETTING_TYPES = ("int", "float", "str", "bool", "choice")
+
+
+@dataclass(frozen=True)
+class Setting:
+    """A declared driver setting (the way a node declares a ``Param``).
+
+    Parameters
+    ----------
+    name : str
+        Key in the rig file (``exposure_ms``, ``serial``, ``port``).
+    type : {"int", "float", "str", "bool", "choice"}
+    default : Any
+        Value when the rig file leaves it out; ``None`` means "automatic"
+        (the driver decides, e.g. the first camera found).
+    range : (lo, hi), optional
+        Inclusive bounds of an ``int``/``float``.
+    unit : str
+        ``"ms"``, ``"dB"``, ``"deg"``, ``"steps/deg"``, ... (``""`` for none).
+    choices : tuple of str
+        Allowed values of a ``choice``.
+    description : str
+        One line for ``fringescan devices --settings`` and the window's tooltips.
+
+    Examples
+    --------
+    >>> s = Setting("exposure_ms", "float", 10.0, range=(0.01, 10000.0), unit="ms")
+    >>> s.check(20)
+    20.0
+    >>> s.check(-1)
+    Traceback (most recent call last):
+    ...
+    ValueError: setting 'exposure_ms' must lie in [0.01, 10000.0] ms, got -1
+    """
+
+    name: str
+    type: str
+    default: Any = None
+    range: tuple[float, float] | None = None
+    unit: str = ""
+    choices: tuple[str, ...] = ()
+    description: str = ""
+
+    def __post_init__(self) -> None:
+        if self.type not in _SETTING_TYPES:
+            raise ValueError(f"setting {self.name!r}: type must be one of {_SETTING_TYPES}")
+        if self.type == "choice" and not self.choices:
+            raise ValueError(f"setting {self.name!r}: a choice needs choices")
+        if self.default is not None:
+            self.check(self.default)
+
+    def check(self, value: Any) -> Any:
+        """``value`` converted to the declared type; ``ValueError`` naming the setting."""
+        n, t = self.name, self.type
+        if value is None:
+            return None
+        if t == "bool":
+            if not isinstance(value, (bool, np.bool_)):
+                raise ValueError(f"setting {n!r} must be true or false, got {value!r}")
+            return bool(value)
+        if t == "str":
+            if not isinstance(value, (str, int)) or isinstance(value, bool):
+                raise ValueError(f"setting {n!r} must be text, got {value!r}")
+            return str(value)
+        if t == "choice":
+            if str(value) not in self.choices:
+                raise ValueError(f"setting {n!r} must be one of {', '.join(self.choices)}, "
+                                 f"got {value!r}")
+            return str(value)
+        if isinstance(value, bool) or not isinstance(value, (int, float, np.integer,
+                                                             np.floating)):
+            raise ValueError(f"setting {n!r} must be a number, got {value!r}")
+        if t == "int":
+            if float(value) != int(value):
+                raise ValueError(f"setting {n!r} must be a whole number, got {value!r}")
+            v: float = int(value)
+        else:
+            v = float(value)
+            if not math.isfinite(v):
+                raise ValueError(f"setting {n!r} must be finite, got {value!r}")
+        if self.range is not None and not (self.range[0] <= v <= self.range[1]):
+            unit = f" {self.unit}" if self.unit else ""
+            raise ValueError(f"setting {n!r} must lie in [{self.range[0]}, {self.range[1]}]"
+                             f"{unit}, got {value!r}")
+        return v
+
+    def describe(self) -> str:
+        """One line: name, type, unit, range or choices, default."""
+        bits = [self.type]
+        if self.unit:
+            bits.append(self.unit)
+        if self.range is not None:
+            bits.append(f"{self.range[0]:g}..{self.range[1]:g}")
+        if self.choices:
+            bits.append("|".join(self.choices))
+        default = "auto" if self.default is None else repr(self.default)
+        return f"{self.name} ({', '.join(bits)}; default {default}): {self.description}"
+
+
+@dataclass(frozen=True)
+class DetectedDevice:
+    """A device a driver can see now (``fringescan devices``).
+
+    Attributes
+    ----------
+    id : str
+        What to put in the rig file to select it (a serial number, a screen
+        index, a port, a USB bus address).
+    description : str
+        Model and vendor in words.
+    details : dict
+        Anything else worth showing (resolution, firmware, interface).
+    """
+
+    id: str
+    description: str
+    details: dict = field(default_factory=dict)
+
+
+@dataclass
+class RigContext:
+    """What a driver may need from the rest of the rig when it is built.
+
+    Attributes
+    ----------
+    scene : object or None
+        A :class:`~fringescan.devices.virtual.VirtualRig` when the rig file has a
+        ``scene`` section: the virtual devices render it, and camera emulators
+        (pylon's) are fed the frames it renders, so an emulated rig has a truth.
+    camera, projector, turntable : Device or None
+        The devices built so far (a camera driver is built after the projector
+        and the turntable, so it can see what they show and where they are).
+    base_dir : pathlib.Path or None
+        Folder of the rig file (relative paths in settings are resolved from it).
+    prompt : callable or None
+        ``prompt(current_deg, target_deg) -> bool`` for a manual turntable (the
+        terminal's by default; the window passes a dialog).
+    """
+
+    scene: Any = None
+    camera: Any = None
+    projector: Any = None
+    turntable: Any = None
+    base_dir: Any = None
+    prompt: Any = None
 
 
 @dataclass
@@ -106,9 +261,74 @@ class Device(abc.ABC):
     """
 
     kind = "device"
+    #: Name of the driver in rig files and ``fringescan devices`` (``"basler"``).
+    driver_name: str = ""
+    #: One line on what the driver drives.
+    summary: str = ""
+    #: Declared settings (rig-file keys), checked by :meth:`check_settings`.
+    settings: tuple[Setting, ...] = ()
+    #: Import names of the libraries the driver needs (imported inside the driver only).
+    requires: tuple[str, ...] = ()
+    #: The ``pip install 'fringescan[EXTRA]'`` extra that installs them.
+    extra: str = ""
 
     def __init__(self) -> None:
         self._is_open = False
+
+    # --- declaration ---------------------------------------------------------
+    @classmethod
+    def availability(cls) -> tuple[bool, str]:
+        """``(usable, why)``: whether the driver's libraries import here.
+
+        A library that raises anything at import (even ``SystemExit``) makes the
+        driver unavailable, never the program fail.
+        """
+        import importlib
+
+        for mod in cls.requires:
+            try:
+                importlib.import_module(mod)
+            except KeyboardInterrupt:
+                raise
+            except BaseException as exc:  # noqa: BLE001 - a vendor SDK may raise anything
+                hint = f": pip install 'fringescan[{cls.extra}]'" if cls.extra else ""
+                if isinstance(exc, ModuleNotFoundError):
+                    return False, f"{mod} is not installed{hint}"
+                return False, f"{mod} fails to import ({type(exc).__name__}: {exc}){hint}"
+        return True, "ready"
+
+    @classmethod
+    def detect(cls) -> list[DetectedDevice]:
+        """The devices of this driver that are connected now (default: none known)."""
+        return []
+
+    @classmethod
+    def check_settings(cls, settings: Mapping[str, Any] | None) -> dict:
+        """Rig-file settings checked against :attr:`settings`, defaults filled in.
+
+        Raises
+        ------
+        ValueError
+            An unknown key (naming the known ones) or a value of the wrong type
+            or outside its range.
+        """
+        given = dict(settings or {})
+        known = {s.name: s for s in cls.settings}
+        unknown = sorted(set(given) - set(known))
+        if unknown:
+            raise ValueError(f"{cls.kind} driver '{cls.driver_name}' has no setting "
+                             f"{', '.join(repr(u) for u in unknown)} (its settings: "
+                             f"{', '.join(known) or 'none'})")
+        return {name: s.check(given.get(name, s.default)) for name, s in known.items()}
+
+    @classmethod
+    def from_settings(cls, settings: Mapping[str, Any], context: RigContext):
+        """Build the device from checked rig-file settings (default: ``cls(**settings)``)."""
+        return cls(**settings)
+
+    def describe(self) -> dict:
+        """What the manifest records of this device: driver, model, serial, settings."""
+        return {"driver": self.driver_name or type(self).__name__}
 
     @property
     def is_open(self) -> bool:
@@ -192,6 +412,8 @@ class Camera(Device):
         self._trigger_mode = "software"
         self.trigger_mode = trigger_mode
         self._frame_index = 0
+        #: Longest wait for one frame, seconds (drivers pass it to their SDK).
+        self.timeout_s = 5.0
 
     @property
     def resolution(self) -> tuple[int, int]:
@@ -234,6 +456,19 @@ class Camera(Device):
 
     def _set_exposure(self, exposure_ms: float) -> None:
         """Driver hook: apply a validated exposure (default: nothing to do)."""
+
+    def _set_format(self, resolution: tuple[int, int], bit_depth: int) -> None:
+        """For drivers: the image size and significant bits read from the device at open."""
+        self._resolution = _check_resolution(resolution)
+        self._bit_depth = _check_bits(bit_depth)
+
+    def flush(self) -> int:
+        """Drop frames the camera or its driver buffered (returns how many; default 0).
+
+        The capture loop calls it after a new pattern is presented, so a camera
+        without a trigger never hands over a frame exposed on the previous one.
+        """
+        return 0
 
     def _frame_metadata(self) -> dict:
         """Driver hook: extra metadata for the next frame (default: none)."""
@@ -313,6 +548,11 @@ class Projector(Device):
         self._bit_depth = _check_bits(bit_depth)
         self._current: np.ndarray | None = None
         self._current_metadata: dict = {}
+        #: ``time.time()`` when the current pattern was reported on screen.
+        self.presented_at: float | None = None
+        #: Time from "presented" to light that is steady on the object (ms): a display's
+        #: pipeline, a DMD's sequence start. The capture loop waits it after each show.
+        self.latency_ms = 0.0
 
     @property
     def resolution(self) -> tuple[int, int]:
@@ -370,7 +610,8 @@ class Projector(Device):
         """
         self._require_open()
         p = self._validate(pattern)
-        self._show(p)
+        presented = self._show(p)
+        self.presented_at = float(presented) if presented is not None else time.time()
         self._current = p
         self._current_metadata = dict(metadata or {})
 
@@ -403,8 +644,12 @@ class Projector(Device):
             yield k
 
     @abc.abstractmethod
-    def _show(self, pattern: np.ndarray) -> None:
-        """Driver hook: display a validated pattern."""
+    def _show(self, pattern: np.ndarray) -> float | None:
+        """Driver hook: display a validated pattern and return once it is on screen.
+
+        Returns the ``time.time()`` at which it was presented, if the device
+        reports it (else ``None``: the return time is taken).
+        """
 
 
 class Turntable(Device):
@@ -490,6 +735,16 @@ class Turntable(Device):
     def rotate_by(self, delta_deg: float) -> None:
         """Turn by ``delta_deg`` degrees from the current angle."""
         self.rotate_to(self._angle_deg + float(delta_deg))
+
+    def home(self) -> None:
+        """Find the stage's reference position and call it 0 degrees (default: the
+        current position is 0)."""
+        self._require_open()
+        self._home()
+        self._angle_deg = 0.0
+
+    def _home(self) -> None:
+        """Driver hook: run the homing cycle (default: nothing to do)."""
 
     @abc.abstractmethod
     def _rotate_to(self, angle_deg: float) -> None:

@@ -14,7 +14,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from fringescan.devices.base import DeviceError, Turntable
+from fringescan.devices.base import DeviceError, Setting, Turntable
 
 Prompt = Callable[[float, float], bool]
 
@@ -58,10 +58,33 @@ class ManualTurntable(Turntable):
     (30.0, [(0.0, 30.0)])
     """
 
-    def __init__(self, axis_point: np.ndarray, axis_direction: np.ndarray,
-                 prompt: Prompt | None = None) -> None:
+    driver_name = "manual"
+    summary = "a turntable turned by hand: each view waits for the user to confirm"
+    settings = (
+        Setting("settle_ms", "float", 0.0, range=(0.0, 60000.0), unit="ms",
+                description="wait after the user confirms (let the object stop swaying)"),
+    )
+
+    def __init__(self, axis_point: np.ndarray = (0.0, 0.0, 1100.0),
+                 axis_direction: np.ndarray = (0.0, -1.0, 0.0),
+                 prompt: Prompt | None = None, settle_ms: float = 0.0) -> None:
         super().__init__(axis_point, axis_direction)
         self._prompt = console_prompt if prompt is None else prompt
+        self.settle_ms = float(settle_ms)
+
+    @classmethod
+    def from_settings(cls, settings, context):
+        return cls(prompt=getattr(context, "prompt", None), **settings)
+
+    @classmethod
+    def detect(cls):
+        from fringescan.devices.base import DetectedDevice
+
+        return [DetectedDevice("manual", "you, turning the object by hand")]
+
+    def describe(self) -> dict:
+        return {"driver": self.driver_name, "model": "manual turntable",
+                "settle_ms": self.settle_ms}
 
     def _open(self) -> None:
         pass

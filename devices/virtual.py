@@ -28,7 +28,15 @@ from typing import Any
 
 import numpy as np
 
-from fringescan.devices.base import Camera, Projector, Turntable
+from fringescan.devices.base import (
+    Camera,
+    DeviceError,
+    DeviceTimeout,
+    Projector,
+    RigContext,
+    Setting,
+    Turntable,
+)
 from fringescan.processing.camera import PinholeModel, look_at
 
 __all__ = [
@@ -39,6 +47,10 @@ __all__ = [
     "VirtualProjector",
     "VirtualTurntable",
     "open_virtual_rig",
+    "scene_from_settings",
+    "scene_frame",
+    "frame_seed",
+    "DRIVERS",
     "load_mesh",
     "available_meshes",
     "checker_texture",
@@ -706,8 +718,106 @@ class VirtualRig:
 
 
 # --------------------------------------------------------------------------- devices
+def frame_seed(scene_seed: int, view: int | str, frame: int, rescans: int = 0) -> list[int]:
+    """The noise seed of one frame of a capture: a resumed capture renders the same frames.
+
+    ``view`` is a view index or ``"reference"``; a rescan is a new capture, so
+    its count enters the seed (as ``fringescan scan`` always did).
+
+    Examples
+    --------
+    >>> frame_seed(0, 2, 5), frame_seed(0, "reference", 1), frame_seed(3, 0, 0, rescans=1)
+    ([0, 3, 5], [0, 0, 1], [3, 1, 0, 1])
+    """
+    key = [int(scene_seed), 0 if view == "reference" else int(view) + 1, int(frame)]
+    return key + [int(rescans)] if rescans else key
+
+
+def scene_from_settings(settings: dict | None) -> VirtualRig:
+    """The virtual scene of a rig file's ``scene`` section.
+
+    Keys: ``object`` (built-in mesh or a mesh file in mm, default ``bunny``),
+    ``seed`` (noise seed, default 0), ``config`` (:class:`RigConfig` fields to
+    change, e.g. ``projector_gamma``), ``albedo`` (0..1, default 0.8).
+
+    Raises
+    ------
+    ValueError
+        An unknown key, an unknown object or a bad configuration value.
+    """
+    d = dict(settings or {})
+    unknown = sorted(set(d) - {"object", "seed", "config", "albedo"})
+    if unknown:
+        raise ValueError(f"scene: unknown keys {unknown} (known: object, seed, config, albedo)")
+    obj = str(d.get("object", "bunny"))
+    if obj not in available_meshes() and not pathlib.Path(obj).is_file():
+        raise ValueError(f"scene: unknown object {obj!r}: use one of {available_meshes()} "
+                         "or a mesh file (mm)")
+    config = RigConfig.from_dict(dict(d.get("config") or {}))
+    rig = VirtualRig(obj, config, albedo=float(d.get("albedo", 0.8)), rng=int(d.get("seed", 0)))
+    rig.seed = int(d.get("seed", 0))
+    return rig
+
+
+def scene_frame(context: RigContext, exposure_ms: float) -> np.ndarray:
+    """The image the rig's virtual scene shows its camera now, for camera emulators.
+
+    The pattern is the one ``context.projector`` shows (black before any), the
+    object stands at ``context.turntable``'s angle, and the noise is seeded by
+    the ``frame_key`` the capture loop puts in the pattern's metadata (so a
+    resumed or repeated capture is identical), else drawn afresh.
+
+    Returns
+    -------
+    (H, W) uint16
+        Codes of ``scene.config.camera_bits`` significant bits.
+
+    Raises
+    ------
+    DeviceError
+        When the rig has no scene, or the projector's resolution is not the scene's.
+    """
+    scene = context.scene
+    if scene is None:
+        raise DeviceError("this camera is an emulator fed by the rig's virtual scene, but the "
+                          "rig file has no 'scene' section")
+    proj, tt = context.projector, context.turntable
+    if tt is not None:
+        scene.set_turntable(float(tt.angle_deg))
+    wp, hp = scene.config.projector_size
+    pattern = None if proj is None or not proj.is_open else proj.current_pattern
+    if pattern is None:
+        pattern = np.zeros((hp, wp))
+    elif pattern.shape != (hp, wp):
+        raise DeviceError(f"the projector shows {pattern.shape[1]}x{pattern.shape[0]} patterns "
+                          f"but the virtual scene's projector is {wp}x{hp}; set "
+                          "scene.config.projector_size to the projector's resolution")
+    key = (proj.current_metadata.get("frame_key") if proj is not None else None)
+    if key is not None:
+        scene.rng = np.random.default_rng(list(key))
+    return scene.render(pattern, exposure_ms=exposure_ms)
+
+
+def _detect_virtual(kind: str) -> list:
+    from fringescan.devices.base import DetectedDevice
+
+    return [DetectedDevice("virtual", f"the built-in virtual rig's {kind} (needs a rig file "
+                                      "'scene' section)")]
+
+
+def _scene_of(context: RigContext | None, driver: str) -> VirtualRig:
+    scene = None if context is None else context.scene
+    if scene is None:
+        raise DeviceError(f"the virtual {driver} needs the rig file's 'scene' section "
+                          "(object, seed) to know what it looks at")
+    return scene
+
+
 class VirtualProjector(Projector):
     """A :class:`Projector` that lights a :class:`VirtualRig`.
+
+    With ``trigger_out`` it fires the camera of the same rig at each pattern, as
+    a DMD's TRIG_OUT line does (for the capture loop's hardware-trigger mode).
 
     Examples
     --------
@@ -718,9 +828,35 @@ class VirtualProjector(Projector):
     {'period_px': 32}
     """
 
-    def __init__(self, rig: VirtualRig) -> None:
+    driver_name = "virtual"
+    summary = "the virtual rig's projector (renders into the rig's scene)"
+    settings = (
+        Setting("latency_ms", "float", 0.0, range=(0.0, 10000.0), unit="ms",
+                description="wait after each pattern before the camera is triggered"),
+        Setting("trigger_out", "bool", False,
+                description="fire the virtual camera at each pattern (hardware trigger)"),
+    )
+
+    def __init__(self, rig: VirtualRig, *, latency_ms: float = 0.0,
+                 trigger_out: bool = False) -> None:
         super().__init__(rig.config.projector_size, rig.config.projector_bits)
         self.rig = rig
+        self.latency_ms = float(latency_ms)
+        self.trigger_out = bool(trigger_out)
+        self.triggers = 0  # pulses sent on the trigger line
+
+    @classmethod
+    def from_settings(cls, settings, context):
+        return cls(_scene_of(context, "projector"), **settings)
+
+    @classmethod
+    def detect(cls):
+        return _detect_virtual("projector")
+
+    def describe(self) -> dict:
+        return {"driver": self.driver_name, "model": "virtual projector",
+                "resolution": list(self.resolution), "bit_depth": self.bit_depth,
+                "latency_ms": self.latency_ms, "trigger_out": self.trigger_out}
 
     def _open(self) -> None:
         pass
@@ -729,7 +865,8 @@ class VirtualProjector(Projector):
         pass
 
     def _show(self, pattern: np.ndarray) -> None:
-        pass
+        if self.trigger_out:
+            self.triggers += 1
 
 
 class VirtualCamera(Camera):
@@ -737,14 +874,47 @@ class VirtualCamera(Camera):
 
     With no projector, or before any pattern is shown, it records a black
     pattern (ambient light only). The exposure scales the signal linearly
-    relative to ``rig.config.exposure_ms``.
+    relative to ``rig.config.exposure_ms``. In ``"hardware"`` trigger mode a
+    frame exists only for a pulse of the projector's trigger line (one frame
+    per pattern); a grab without one times out, as a real camera would.
     """
 
-    def __init__(self, rig: VirtualRig, projector: VirtualProjector | None = None) -> None:
+    driver_name = "virtual"
+    summary = "the virtual rig's camera (ray-traced scene, shot and read noise)"
+    settings = (
+        Setting("exposure_ms", "float", None, range=(0.001, 100000.0), unit="ms",
+                description="exposure (default: the scene's, 10 ms = 82 % of full well "
+                            "on white)"),
+        Setting("trigger", "choice", "software", choices=("software", "hardware"),
+                description="software: a frame per grab; hardware: a frame per projector "
+                            "trigger pulse"),
+    )
+
+    def __init__(self, rig: VirtualRig, projector: VirtualProjector | None = None, *,
+                 exposure_ms: float | None = None, trigger: str = "software") -> None:
         super().__init__(rig.config.camera_size, rig.config.camera_bits,
-                         exposure_ms=rig.config.exposure_ms)
+                         exposure_ms=rig.config.exposure_ms if exposure_ms is None
+                         else exposure_ms, trigger_mode=trigger)
         self.rig = rig
         self.projector = projector
+        self._seen_triggers = 0
+        self.context: RigContext | None = None
+
+    @classmethod
+    def detect(cls):
+        return _detect_virtual("camera")
+
+    @classmethod
+    def from_settings(cls, settings, context):
+        proj = context.projector if isinstance(context.projector, VirtualProjector) else None
+        cam = cls(_scene_of(context, "camera"), proj, **settings)
+        cam.context = context
+        return cam
+
+    def describe(self) -> dict:
+        return {"driver": self.driver_name, "model": "virtual camera",
+                "resolution": list(self.resolution), "bit_depth": self.bit_depth,
+                "exposure_ms": self.exposure_ms, "trigger": self.trigger_mode}
 
     def _open(self) -> None:
         pass
@@ -757,6 +927,14 @@ class VirtualCamera(Camera):
         return None if p is None or not p.is_open else p.current_pattern
 
     def _grab_image(self) -> np.ndarray:
+        if self.trigger_mode == "hardware":
+            fired = 0 if self.projector is None else self.projector.triggers
+            if fired <= self._seen_triggers:
+                raise DeviceTimeout(f"virtual camera: no trigger pulse within {self.timeout_s:g} "
+                                    "s (is the projector's trigger_out on?)")
+            self._seen_triggers = fired
+        if self.context is not None and self.context.scene is self.rig:
+            return scene_frame(self.context, self.exposure_ms)
         pattern = self._current()
         if pattern is None:
             w, h = self.rig.config.projector_size
@@ -773,10 +951,30 @@ class VirtualCamera(Camera):
 class VirtualTurntable(Turntable):
     """A :class:`Turntable` that turns the object of a :class:`VirtualRig`."""
 
-    def __init__(self, rig: VirtualRig) -> None:
+    driver_name = "virtual"
+    summary = "the virtual rig's turntable (turns the scene's object)"
+    settings = (
+        Setting("settle_ms", "float", 0.0, range=(0.0, 60000.0), unit="ms",
+                description="wait after each move before capturing"),
+    )
+
+    def __init__(self, rig: VirtualRig, *, settle_ms: float = 0.0) -> None:
         super().__init__(rig.config.turntable_axis_point_mm, rig.config.turntable_axis_direction)
         self.rig = rig
+        self.settle_ms = float(settle_ms)
         self._angle_deg = rig.angle_deg
+
+    @classmethod
+    def from_settings(cls, settings, context):
+        return cls(_scene_of(context, "turntable"), **settings)
+
+    @classmethod
+    def detect(cls):
+        return _detect_virtual("turntable")
+
+    def describe(self) -> dict:
+        return {"driver": self.driver_name, "model": "virtual turntable",
+                "settle_ms": self.settle_ms}
 
     @property
     def is_virtual(self) -> bool:
@@ -790,6 +988,10 @@ class VirtualTurntable(Turntable):
 
     def _rotate_to(self, angle_deg: float) -> None:
         self.rig.set_turntable(angle_deg)
+
+
+#: The virtual rig's drivers (the ``virtual`` entry point of ``fringescan.devices``).
+DRIVERS = [VirtualCamera, VirtualProjector, VirtualTurntable]
 
 
 def open_virtual_rig(mesh: Any = "bunny", config: RigConfig | None = None,

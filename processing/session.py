@@ -37,6 +37,9 @@ FORMAT_VERSION = 1
 MANIFEST = "session.json"
 CALIBRATION = "calibration.yml"
 FRAME_KINDS = ("fringe", "gray", "white", "black")
+#: What the manifest records of how each frame was captured (the capture loop's metadata).
+FRAME_METADATA = ("exposure_ms", "timestamp", "presented_at", "device_timestamp", "frame_id",
+                  "retries", "saturated")
 
 
 class SessionError(ValueError):
@@ -623,7 +626,7 @@ class Session:
         write_image(p, image)
         if metadata:
             self._view(view)["frames"][i].update(
-                {k: v for k, v in metadata.items() if k in ("exposure_ms", "timestamp")})
+                {k: v for k, v in metadata.items() if k in FRAME_METADATA and v is not None})
         return p
 
     def mark_view_complete(self, view: int | str) -> None:
