@@ -100,7 +100,7 @@ def choose_exposure(rig: Any, protocol: Any) -> float:
 
 def check_frame(frame: Frame, *, kind: str, shape: tuple[int, int], bit_depth: int,
                 previous: Frame | None = None, dark_fraction: float = 0.02,
-                saturated_fraction: float = 0.5) -> dict:
+                saturated_fraction: float = 0.5, lit: bool | None = None) -> dict:
     """Check one captured frame; returns its statistics, raises :class:`FrameCheckError`.
 
     Parameters
@@ -108,7 +108,13 @@ def check_frame(frame: Frame, *, kind: str, shape: tuple[int, int], bit_depth: i
     frame : Frame
         As grabbed (image and metadata).
     kind : {"white", "black", "fringe", "gray"}
-        What was projected: every kind but ``black`` must show light.
+        What was projected.
+    lit : bool, optional
+        Whether the frame must show light: default True for ``white`` only. A
+        coarse fringe (one fringe over the projector) at one phase step, or a
+        Gray-code bit, can leave a small object dark; the capture loop also
+        checks fringe frames whose period is at most an eighth of the
+        projector, which light any object over several fringes.
     shape : (H, W)
         The session's camera size.
     bit_depth : int
@@ -143,6 +149,7 @@ def check_frame(frame: Frame, *, kind: str, shape: tuple[int, int], bit_depth: i
     codes up to 3000 exceed the 8-bit range (max 255
     """
     img = frame.image
+    lit = (kind == "white") if lit is None else bool(lit)
     if img.shape != tuple(shape):
         raise FrameCheckError(f"frame is {img.shape[1]}x{img.shape[0]}, the session's camera is "
                               f"{shape[1]}x{shape[0]}")
@@ -156,14 +163,21 @@ def check_frame(frame: Frame, *, kind: str, shape: tuple[int, int], bit_depth: i
     p999 = float(np.percentile(sub, 99.9))
     saturated = float(np.count_nonzero(sub >= top)) / sub.size
     md, pm = frame.metadata, (previous.metadata if previous is not None else None)
+    if int(md.get("dropped_frames") or 0) > 0:  # the driver saw its counter skip
+        raise FrameCheckError(f"the camera dropped {int(md['dropped_frames'])} frames before "
+                              "this one (bandwidth, or a trigger while busy)")
     if pm is not None:
         if "timestamp" in md and "timestamp" in pm and md["timestamp"] <= pm["timestamp"]:
             raise FrameCheckError("frame timestamp does not increase (a stale buffered frame)")
+        # A driver that numbers frames itself reports frame_id (a consecutive counter);
+        # one that only sees the device's block ids reports the gap as dropped_frames.
         fid, pid = md.get("frame_id"), pm.get("frame_id")
-        if fid is not None and pid is not None and int(fid) != int(pid) + 1:
+        # GigE Vision's 16-bit block ids wrap from 65535 to 1 (0 is reserved).
+        if fid is not None and pid is not None and int(fid) != int(pid) + 1 and not (
+                int(pid) == 65535 and int(fid) == 1):
             raise FrameCheckError(f"camera frame counter jumped from {pid} to {fid}: "
                                   f"{int(fid) - int(pid) - 1} frames dropped")
-    if kind != "black" and p999 < dark_fraction * top:
+    if lit and p999 < dark_fraction * top:
         raise FrameCheckError(f"a lit frame is all dark (99.9 % of pixels below "
                               f"{p999:.0f} of {top}): is the projector on, the lens cap off, "
                               "the exposure long enough?")
@@ -304,7 +318,8 @@ def capture_session(session: Any, rig: Any, *, protocol: Any = None,
                     meta = {"exposure_ms": exposure, "timestamp": md.get("timestamp"),
                             "presented_at": md.get("presented_at"),
                             "device_timestamp": md.get("device_timestamp"),
-                            "frame_id": md.get("frame_id"), "retries": tries,
+                            "frame_id": md.get("frame_id", md.get("block_id")),
+                            "retries": tries,
                             "saturated": round(stats["saturated"], 6)}
                     session.write_frame(v, i, frame.image, meta)
                     if stats["saturated"] > 0:
@@ -348,9 +363,12 @@ def _take(rig, pattern, spec, key, view, i, shape, bits, previous, report):
             _sleep_ms(float(getattr(proj, "latency_ms", 0.0)) + opts.settle_ms)
             cam.flush()
             frame = cam.grab({"presented_at": proj.presented_at})
+            extent = proj.resolution[0 if spec.axis == "x" else 1]
+            lit = spec.kind == "white" or (spec.kind == "fringe"
+                                           and spec.period_px * 8 <= extent)
             stats = check_frame(frame, kind=spec.kind, shape=shape, bit_depth=bits,
                                 previous=previous, dark_fraction=opts.dark_fraction,
-                                saturated_fraction=opts.saturated_fraction)
+                                saturated_fraction=opts.saturated_fraction, lit=lit)
         except (FrameCheckError, DeviceTimeout) as exc:
             last_error = str(exc)
             report.retries += 1
