@@ -369,23 +369,12 @@ def test_scan_with_a_rig_file_equals_the_virtual_scan(tmp_path):
     assert main(["scan", str(tmp_path / "a"), "--rescan", "1", "--quiet"]) == 0
 
 
-def test_scan_refuses_a_real_rig_without_calibration(tmp_path, capsys):
-    from fringescan.app.cli import main
-
-    spec = _spec()
-    del spec["scene"]
-    spec["camera"] = {"driver": "opencv", "device": str(tmp_path / "f%04d.png")}
-    import cv2
-
-    for k in range(3):
-        cv2.imwrite(str(tmp_path / f"f{k:04d}.png"), np.full((16, 16), 100, np.uint8))
-    spec["projector"] = {"driver": "virtual"}
-    spec["scene"] = {"object": "plane", "config": SMALL}
-    save_rig_file(tmp_path / "r.yml", spec)
-    rig = build_rig(load_rig_file(tmp_path / "r.yml"), path=tmp_path / "r.yml")
-    rig.context.scene = None
+def test_a_real_rig_without_calibration_is_refused_with_the_fix(tmp_path):
+    """No calibration file and no virtual scene whose truth could stand in."""
     from fringescan.app.cli import session_calibration
 
+    rig = build_rig(_spec())
+    rig.context.scene = None  # as if the devices were real
     with pytest.raises(ValueError, match="calibrate capture --rig"):
         session_calibration(rig)
 
