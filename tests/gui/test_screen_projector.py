@@ -14,7 +14,6 @@ it passes.
 from __future__ import annotations
 
 import os
-import select
 import shutil
 import signal
 import struct
@@ -42,36 +41,9 @@ SCREENS = ((1280, 1024), (1920, 1080))
 
 
 @pytest.fixture(scope="session")
-def xvfb():
-    """A private two-screen Xvfb on a free display number (``-displayfd`` picks it)."""
-    read_fd, write_fd = os.pipe()
-    cmd = ["Xvfb", "-displayfd", str(write_fd), "-nolisten", "tcp", "-noreset"]
-    for k, (w, h) in enumerate(SCREENS):
-        cmd += ["-screen", str(k), f"{w}x{h}x24"]
-    proc = subprocess.Popen(cmd, pass_fds=(write_fd,), stdout=subprocess.DEVNULL,
-                            stderr=subprocess.PIPE)
-    os.close(write_fd)
-    number = b""
-    deadline = time.monotonic() + 20
-    while not number.endswith(b"\n") and time.monotonic() < deadline:
-        ready, _, _ = select.select([read_fd], [], [], 0.5)
-        if ready:
-            chunk = os.read(read_fd, 16)
-            if not chunk:
-                break
-            number += chunk
-    os.close(read_fd)
-    if not number.strip():
-        proc.kill()
-        pytest.skip(f"Xvfb did not start: {proc.communicate(timeout=5)[1][-500:]!r}")
-    display = f":{int(number)}"
-    yield display
-    proc.terminate()
-    try:
-        proc.wait(5)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        proc.wait(5)
+def xvfb(two_screen_display):
+    """The suite's private two-screen Xvfb (conftest.py): screens of SCREENS' sizes."""
+    return two_screen_display
 
 
 def read_xwd(data: bytes) -> np.ndarray:
