@@ -64,7 +64,8 @@ class CaptureReport:
 
     @property
     def median_overhead_ms(self) -> float:
-        """Median time per frame beyond the exposure (show, wait, transfer, check, write)."""
+        """Median time per frame beyond the exposure: pattern, show, wait, trigger,
+        transfer, check and write (the turntable's moves are not in it)."""
         return float(np.median(self.overhead_ms)) if self.overhead_ms else 0.0
 
     def summary(self) -> str:
@@ -308,6 +309,7 @@ def capture_session(session: Any, rig: Any, *, protocol: Any = None,
             try:
                 for i in frames:
                     check_cancelled(progress)
+                    t_frame = time.perf_counter()
                     spec = specs[i]
                     pattern = protocol.pattern(spec, size=size)
                     key = frame_seed(seed, v, i, rescans)
@@ -322,6 +324,8 @@ def capture_session(session: Any, rig: Any, *, protocol: Any = None,
                             "retries": tries,
                             "saturated": round(stats["saturated"], 6)}
                     session.write_frame(v, i, frame.image, meta)
+                    report.overhead_ms.append(max(
+                        (time.perf_counter() - t_frame) * 1000.0 - exposure, 0.0))
                     if stats["saturated"] > 0:
                         report.saturated_frames += 1
                     report.frames += 1
@@ -357,7 +361,6 @@ def _take(rig, pattern, spec, key, view, i, shape, bits, previous, report):
           "view": view, "frame": i, "frame_key": key}
     last_error = ""
     for attempt in range(opts.retries + 1):
-        t_start = time.perf_counter()
         try:
             proj.show(pattern, md)
             _sleep_ms(float(getattr(proj, "latency_ms", 0.0)) + opts.settle_ms)
@@ -377,8 +380,6 @@ def _take(rig, pattern, spec, key, view, i, shape, bits, previous, report):
             # A frame counter that jumped stays jumped: compare the retry with this frame.
             previous = None
             continue
-        elapsed_ms = (time.perf_counter() - t_start) * 1000.0
-        report.overhead_ms.append(max(elapsed_ms - cam.exposure_ms, 0.0))
         return frame, stats, attempt
     name = f"view {view} frame {i} ({spec.kind}" + (
         f" P{spec.period_px:g} step {spec.step}" if spec.kind == "fringe" else "") + ")"

@@ -276,6 +276,7 @@ class GrblTurntable(Turntable):
         self._wco: list[float] | None = None
         self._status: dict[str, Any] = {}
         self._status_sent: float | None = None
+        self._status_asked = float("-inf")  # when the last '?' of a move's polling went out
         self.log: list[str] = []  # the lines received, for diagnosis
 
     # --- declaration -----------------------------------------------------------------
@@ -537,9 +538,14 @@ class GrblTurntable(Turntable):
             until = deadline
             if poll:
                 now = time.monotonic()
-                if self._status_sent is None or now - self._status_sent > 0.5:
-                    self._write(b"?")  # never two '?' pending: GRBL would drop the second
-                    self._status_sent = now
+                # At most one '?' pending (GRBL would drop the second) and at most one per
+                # _POLL_S (GRBL recommends 5-10 Hz): an answered query does not allow the next
+                # one at once, or a move drew thousands of queries (benchmarks/bench_capture.py).
+                due = now - self._status_asked >= _POLL_S
+                if (self._status_sent is None and due) or (
+                        self._status_sent is not None and now - self._status_sent > 0.5):
+                    self._write(b"?")
+                    self._status_sent = self._status_asked = now
                 until = min(deadline, now + _POLL_S)
             reply = self._readline(until)
             if reply is None:
