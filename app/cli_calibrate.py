@@ -26,7 +26,8 @@ EXIT_USAGE = 2
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp", ".pgm")
 
 __all__ = ["add_commands", "cmd_acceptance", "cmd_camera", "cmd_stereo", "cmd_procam",
-           "cmd_check", "cmd_gamma", "cmd_virtual", "cmd_reference_plane", "cmd_turntable"]
+           "cmd_check", "cmd_gamma", "cmd_virtual", "cmd_reference_plane", "cmd_turntable",
+           "cmd_capture", "cmd_latency"]
 
 
 def _fail(msg: str) -> int:
@@ -508,6 +509,61 @@ def cmd_acceptance(args: argparse.Namespace) -> int:
     return 0 if all(r.passed for r in rows) else 1
 
 
+# --------------------------------------------------------------------------- with a rig
+def _load_rig(path: str):
+    from fringescan.devices.rig import build_rig, load_rig_file
+
+    return build_rig(load_rig_file(path), path=path)
+
+
+def cmd_capture(args: argparse.Namespace) -> int:
+    """Capture Gray-code board poses with a rig into folders ``calibrate procam`` reads."""
+    from fringescan.devices.calibration_capture import capture_calibration, procam_command
+    from fringescan.processing.progress import Cancelled
+
+    board = _board(args)
+    rig = _load_rig(args.rig)
+    out = Path(args.output)
+
+    def on_pose(event: str, index: int, message: str) -> None:
+        print(message, file=sys.stderr if event == "rejected" else sys.stdout, flush=True)
+
+    if rig.scene is not None:
+        print(f"{rig.name}: virtual scene, the board poses are emulated (no prompts)")
+    try:
+        report = capture_calibration(rig, out, board=board, n_poses=args.poses,
+                                     start=args.start, resume=args.resume, on_pose=on_pose)
+    except (KeyboardInterrupt, Cancelled):
+        from fringescan.devices.calibration_capture import finished_poses
+
+        print(f"\ninterrupted: {len(finished_poses(out))} finished poses are kept in {out}; "
+              "continue with --resume", file=sys.stderr)
+        return 130
+    print(report.summary())
+    if len(report.poses) < 3:
+        print(f"warning: {len(report.poses)} poses; calibrate procam needs at least 3 "
+              "(continue with --resume)", file=sys.stderr)
+    from fringescan.devices.calibration_capture import CalibrationPlan
+
+    print("next: " + procam_command(out, CalibrationPlan(rig.projector.resolution), board))
+    return 0
+
+
+def cmd_latency(args: argparse.Namespace) -> int:
+    """Measure the projector latency (pattern reported on screen to light seen by the camera)."""
+    from fringescan.devices.calibration_capture import measure_latency
+
+    rig = _load_rig(args.rig)
+    res = measure_latency(rig, repeats=args.repeats, timeout_s=args.timeout_s)
+    for i, v in enumerate(res.latencies_ms):
+        print(f"repeat {i + 1}: {v:.1f} ms")
+    print(res.summary())
+    configured = float(getattr(rig.projector, "latency_ms", 0.0))
+    print(f"suggested rig file setting: projector latency_ms: {res.suggested_latency_ms:g} "
+          f"(now {configured:g})")
+    return 0
+
+
 # --------------------------------------------------------------------------- parser
 def _board_args(p: argparse.ArgumentParser, board: str | None = None,
                 square: float | None = None) -> None:
@@ -698,3 +754,35 @@ def add_commands(subparsers: argparse._SubParsersAction) -> None:
         a.add_argument(f"--limit-{key.lower()}", type=float, default=lim[key],
                        help=f"limit of {key} in mm (default {lim[key]:g})")
     a.set_defaults(func=_guard(cmd_acceptance))
+
+    cc = sub.add_parser(
+        "capture", help="capture Gray-code board poses with a rig (for calibrate procam)",
+        description="Per board pose: ask you to place the board (a rig with a virtual scene "
+                    "places it itself), project OpenCV's GrayCodePattern sequence for the "
+                    "rig's projector and a white and a black frame, and write OUT/pose_NNN/ "
+                    "(16- or 8-bit PNG as the camera gives) and OUT/capture.json. A pose "
+                    "whose board is not found on the white frame, or whose decoded code does "
+                    "not cover the board, is refused at once so you can retake it. Ctrl-C "
+                    "keeps the finished poses; --resume continues.")
+    cc.add_argument("output", metavar="OUT", help="capture folder (one pose_NNN per pose)")
+    cc.add_argument("--rig", required=True, help="rig file (YAML or JSON)")
+    cc.add_argument("--poses", type=int, default=10, help="board poses (default 10)")
+    cc.add_argument("--start", type=int, default=0,
+                    help="first pose index, the NNN of pose_NNN (default 0)")
+    cc.add_argument("--resume", action="store_true",
+                    help="continue a partial OUT: complete poses are kept")
+    _board_args(cc, board="9x7", square=30.0)
+    cc.set_defaults(func=_guard(cmd_capture))
+
+    la = sub.add_parser(
+        "latency", help="measure the projector latency with a rig",
+        description="Show black, then white, and grab frames as fast as the camera allows "
+                    "until the lit area is brighter than half way between black and white; "
+                    "latency = start of that exposure - the time the projector reported "
+                    "white on screen (ms). Prints each repeat, the median and the spread, "
+                    "the resolution (the frame time) and a latency_ms for the rig file.")
+    la.add_argument("--rig", required=True, help="rig file (YAML or JSON)")
+    la.add_argument("--repeats", type=int, default=5, help="black-to-white repeats (default 5)")
+    la.add_argument("--timeout-s", type=float, default=2.0,
+                    help="longest wait for the light to change, s (default 2)")
+    la.set_defaults(func=_guard(cmd_latency))

@@ -154,6 +154,11 @@ class MainWindow(QMainWindow):
         redo.setShortcut(QKeySequence.Redo)
         e.addAction(undo)
         e.addAction(redo)
+        r = self.menuBar().addMenu("&Rig")
+        self._action(r, "Choose rig file...", lambda: self._choose_device("choose"))
+        self._action(r, "New rig from the detected devices...",
+                     lambda: self._choose_device("new"))
+        self._action(r, "Calibration capture...", self.calibration_capture_dialog)
         v = self.menuBar().addMenu("&View")
         for name in ("camera", "top", "side", "isometric"):
             self._action(v, f"Look from {name}", lambda n=name: self.viewport.set_standard_view(n))
@@ -371,6 +376,30 @@ class MainWindow(QMainWindow):
                 self.open_session(name)
             except ValueError as exc:
                 QMessageBox.warning(self, "fringescan", str(exc))
+
+    def _choose_device(self, what: str) -> None:
+        box = self.session_panel.device
+        box.setCurrentIndex(box.findData(what))
+        self.session_panel._device_chosen(box.currentIndex())
+
+    def calibration_capture_dialog(self, out_folder: str | None = None) -> Any:
+        """Capture board poses with the session panel's rig (Rig > Calibration capture)."""
+        rig = self.session_panel.rig_file()
+        if rig is None:
+            QMessageBox.information(self, "fringescan", "Choose a rig file first (Rig > Choose "
+                                    "rig file, or the session panel's device box): the "
+                                    "calibration is of that rig's camera and projector.")
+            return None
+        if out_folder is None:
+            out_folder = QFileDialog.getExistingDirectory(self, "Folder for the board poses")
+            if not out_folder:
+                return None
+        from fringescan.app.calibration_dialog import CalibrationCaptureDialog
+
+        self.live.stop(wait=True)  # the camera belongs to the calibration now
+        dlg = CalibrationCaptureDialog(rig, out_folder, self)
+        dlg.open()
+        return dlg
 
     def _export_mesh_dialog(self) -> None:
         from fringescan.processing.model import model_paths

@@ -449,12 +449,16 @@ class ProcessWorker(QThread):
     failed = Signal(str, object)
     was_cancelled = Signal()
 
-    def __init__(self, kind: str, kwargs: dict, parent: Any = None) -> None:
+    def __init__(self, kind: str, kwargs: dict, parent: Any = None,
+                 target: Callable | None = None) -> None:
         super().__init__(parent)
         import multiprocessing as mp
 
         self._ctx = mp.get_context("spawn")
         self._kind, self._kwargs = kind, kwargs
+        # The child's entry point: ``target(kind, kwargs, queue, cancel)``, a module-level
+        # function (spawn pickles it by name); default the panel's capture/process jobs.
+        self._target = _child_main if target is None else target
         self._queue = self._ctx.Queue()
         self._cancel = self._ctx.Event()
 
@@ -465,7 +469,7 @@ class ProcessWorker(QThread):
     def run(self) -> None:  # noqa: D102 (the relay thread)
         import queue as _q
 
-        proc = self._ctx.Process(target=_child_main, daemon=True,
+        proc = self._ctx.Process(target=self._target, daemon=True,
                                  args=(self._kind, self._kwargs, self._queue, self._cancel))
         try:
             proc.start()

@@ -152,3 +152,21 @@ def test_rig_dialog_writes_a_rig_file_from_detected_devices(qtbot, tmp_path, mon
     assert spec["calibration"] == "cal/rig.yml"  # relative to the rig file
     assert spec["scene"]["object"] == "bunny"  # the virtual projector needs a scene
     dlg.reject()
+
+
+def test_rig_menu_opens_the_calibration_capture(window, qtbot, tmp_path, monkeypatch):
+    from fringescan.devices.rig import save_rig_file, virtual_rig_spec
+
+    told = []
+    monkeypatch.setattr("fringescan.app.gui.QMessageBox.information",
+                        lambda *a: told.append(a[2]))
+    assert window.calibration_capture_dialog(str(tmp_path / "cal")) is None
+    assert "Choose a rig file first" in told[0]
+    menus = [a.text() for a in window.menuBar().actions()]
+    assert "&Rig" in menus
+    save_rig_file(tmp_path / "v.yml", virtual_rig_spec("plane", 0, BINNED))
+    window.session_panel.set_rig_file(tmp_path / "v.yml")
+    dlg = window.calibration_capture_dialog(str(tmp_path / "cal"))
+    qtbot.waitUntil(dlg.isVisible, timeout=5000)
+    assert dlg.rig_file == str(tmp_path / "v.yml")
+    dlg.reject()
