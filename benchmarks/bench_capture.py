@@ -192,7 +192,7 @@ def run_capture(rig: Any, folder: Path, angles: list[float], calibration: Any,
         session = Session.create(folder, protocol=protocol, calibration=calibration,
                                  angles_deg=angles, camera_bit_depth=rig.camera.bit_depth,
                                  device=rig.describe())
-        stages.wrap(protocol, "pattern", "pattern generation (outside the overhead)")
+        stages.wrap(protocol, "pattern", "pattern generation")
         stages.wrap(rig.projector, "show", "projector show")
         stages.wrap(rig.camera, "grab", "camera grab")
         stages.wrap(session, "write_frame", "session write (PNG)")
@@ -507,9 +507,9 @@ def _fmt(v: Any, spec: str = ".1f") -> str:
 
 def print_table(title: str, rows: list[tuple[str, dict]]) -> None:
     print(title)
-    print("overhead: the loop's CaptureReport.overhead_ms (show to checked frame, minus the "
-          "exposure; the PNG write and the pattern generation are outside it); all-in: loop "
-          "time / frames (everything: moves, patterns, writes)")
+    print("overhead: the loop's CaptureReport.overhead_ms (pattern, show, wait, trigger, "
+          "transfer, check and PNG write, minus the exposure; the turntable's moves are outside "
+          "it); all-in: loop time / frames (everything)")
     name_w = max(len(n) for n, _ in rows) + 2
     head = f"{COLUMNS[0]:<{name_w}}" + "".join(f"{c:>12}" for c in COLUMNS[1:3]) + \
         "".join(f"{c:>22}" if i == 1 else f"{c:>12}" for i, c in enumerate(COLUMNS[3:]))
@@ -547,7 +547,7 @@ def print_split(name: str, r: dict) -> None:
           "time; stages indented are inside the one above):")
     print(f"  {'stage':<44}{'calls':>7}{'median ms':>11}{'ms/frame':>10}{'share':>8}")
     top = []
-    order = ["pattern generation (outside the overhead)", "turntable move (per view)",
+    order = ["pattern generation", "turntable move (per view)",
              "projector show", "  screen round trip (pipe + present)", "camera grab",
              "  scene render", "  TIFF hand-off to pylon", "frame check", "session write (PNG)"]
     for stage in sorted(st, key=lambda s: order.index(s) if s in order else len(order)):

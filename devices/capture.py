@@ -286,6 +286,7 @@ def capture_session(session: Any, rig: Any, *, protocol: Any = None,
                                "line to the camera")
         seed = int((rig.spec.get("scene") or {}).get("seed", 0))
         size = proj.resolution
+        patterns = _Patterns(protocol, size)
         done = 0
         for v in views:
             entry = session._view(v)
@@ -311,7 +312,7 @@ def capture_session(session: Any, rig: Any, *, protocol: Any = None,
                     check_cancelled(progress)
                     t_frame = time.perf_counter()
                     spec = specs[i]
-                    pattern = protocol.pattern(spec, size=size)
+                    pattern = patterns.get(i, spec)
                     key = frame_seed(seed, v, i, rescans)
                     frame, stats, tries = _take(rig, pattern, spec, key, v, i, shape, bits,
                                                 previous, report)
@@ -350,6 +351,40 @@ def capture_session(session: Any, rig: Any, *, protocol: Any = None,
     session.save_manifest()
     progress.update(1.0, f"captured {report.frames} frames")
     return report
+
+
+class _Patterns:
+    """The protocol's patterns, made once per capture where they fit a memory budget.
+
+    Every view shows the same sequence; a 1920 x 1080 pattern takes ~13 ms to make.
+    They are kept as integer gray levels (8 or 16 bits) and turned back into the
+    exact values :meth:`Protocol.pattern` gives (``level / (2**bits - 1)``, the
+    same division as ``quantize``), so a cached capture is bit-identical.
+    """
+
+    BUDGET_BYTES = 256 * 2**20
+
+    def __init__(self, protocol: Any, size: tuple[int, int]) -> None:
+        self.protocol, self.size = protocol, size
+        bits = int(protocol.bit_depth)
+        self.levels = float((1 << bits) - 1)
+        self.dtype = np.uint8 if bits <= 8 else np.uint16
+        per = size[0] * size[1] * np.dtype(self.dtype).itemsize
+        self.enabled = per * protocol.n_frames <= self.BUDGET_BYTES
+        self._codes: dict[int, np.ndarray] = {}
+
+    def get(self, i: int, spec: Any) -> np.ndarray:
+        if not self.enabled:
+            return self.protocol.pattern(spec, size=self.size)
+        codes = self._codes.get(i)
+        if codes is None:
+            p = self.protocol.pattern(spec, size=self.size)
+            codes = np.rint(p * self.levels).astype(self.dtype)
+            if not np.array_equal(codes / self.levels, p):  # not on the gray-level grid
+                self.enabled = False
+                return p
+            self._codes[i] = codes
+        return codes / self.levels
 
 
 def _take(rig, pattern, spec, key, view, i, shape, bits, previous, report):
