@@ -38,7 +38,6 @@ import copy
 import json
 import os
 import platform
-import select
 import shutil
 import subprocess
 import sys
@@ -89,34 +88,18 @@ def machine() -> dict:
 @contextlib.contextmanager
 def xvfb() -> Iterator[str | None]:
     """A private two-screen Xvfb on a free display number; yields ``:N`` (None if none)."""
-    if shutil.which("Xvfb") is None:
+    from fringescan.devices.base import DeviceError
+    from fringescan.devices.screen import start_virtual_display, stop_virtual_display
+
+    try:
+        display, proc = start_virtual_display()
+    except DeviceError:
         yield None
         return
-    read_fd, write_fd = os.pipe()
-    cmd = ["Xvfb", "-displayfd", str(write_fd), "-nolisten", "tcp", "-noreset",
-           "-screen", "0", "1280x1024x24", "-screen", "1", "1920x1080x24"]
-    proc = subprocess.Popen(cmd, pass_fds=(write_fd,), stdout=subprocess.DEVNULL,
-                            stderr=subprocess.DEVNULL)
-    os.close(write_fd)
-    number = b""
-    deadline = time.monotonic() + 20
-    while not number.endswith(b"\n") and time.monotonic() < deadline:
-        ready, _, _ = select.select([read_fd], [], [], 0.5)
-        if ready:
-            chunk = os.read(read_fd, 16)
-            if not chunk:
-                break
-            number += chunk
-    os.close(read_fd)
     try:
-        yield f":{int(number)}" if number.strip() else None
+        yield display
     finally:
-        proc.terminate()
-        try:
-            proc.wait(5)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(5)
+        stop_virtual_display(proc)
 
 
 # --------------------------------------------------------------------------- timers

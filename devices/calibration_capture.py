@@ -314,35 +314,18 @@ class PoseResult:
 
 def _emulate_board(rig: Any, board: Any, index: int, n_poses: int,
                    poses: Sequence | None) -> Any:
-    """Put the board at pose ``index`` in the rig's virtual scene; returns the scene it replaced."""
+    """Put the board at pose ``index`` in the rig's virtual scene; returns the rig's own scene."""
     from fringescan.devices.boards import board_poses, board_rig
 
-    scene = rig.scene
-    original = getattr(rig, "_calibration_scene", None) or scene
+    original = getattr(rig, "_own_scene", None) or rig.scene
     seed = int(getattr(original, "seed", 0))
     if poses is None:
         poses = board_poses(board, max(int(n_poses), index + 1), rng=seed)
     R, t = poses[index]
     new = board_rig(board, R, t, original.config, rng=[seed, 1000 + index])
     new.seed = seed
-    rig._calibration_scene = original
-    rig.context.scene = new
-    for dev in rig.devices():
-        if getattr(dev, "rig", None) is scene:
-            dev.rig = new
-    return original
+    return rig.set_scene(new)
 
-
-def _restore_scene(rig: Any) -> None:
-    original = getattr(rig, "_calibration_scene", None)
-    if original is None:
-        return
-    current = rig.context.scene
-    rig.context.scene = original
-    for dev in rig.devices():
-        if getattr(dev, "rig", None) is current:
-            dev.rig = original
-    rig._calibration_scene = None
 
 
 def capture_pose(rig: Any, out: str | Path, index: int, *, plan: CalibrationPlan, board: Any,
@@ -601,7 +584,7 @@ def capture_calibration(rig: Any, out: str | Path, *, board: Any, n_poses: int =
                         f"saved in {res.folder}")
             index += 1
     finally:
-        _restore_scene(rig)
+        rig.restore_scene()
         if opened_here:
             rig.close()
     return report
@@ -634,7 +617,7 @@ def run_pose_job(rig_file: str, out: str, index: int, n_poses: int, board: Mappi
                 return {"found": False, "message": str(exc), "white": None,
                         "poses": finished_poses(out, plan)}
         finally:
-            _restore_scene(rig)
+            rig.restore_scene()
     return {"found": True, "index": index,
             "message": f"pose {index + 1} of {n_poses}: board found, {res.corners} corners "
                        f"mapped; saved in {res.folder.name}",

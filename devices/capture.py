@@ -339,13 +339,12 @@ def capture_session(session: Any, rig: Any, *, protocol: Any = None,
             session.mark_view_complete(v)
             report.views.append(v)
             if v == "reference":
-                _end_reference(rig)
+                rig.restore_scene()
             if on_view is not None:
                 on_view(v, "captured")
     finally:
         report.seconds = time.time() - t0
-        if getattr(rig, "_reference_scene", None) is not None:
-            _end_reference(rig)
+        rig.restore_scene()
         if opened_here:
             rig.close()
     session.save_manifest()
@@ -426,27 +425,11 @@ def _prepare_reference(rig, ask) -> None:
     if rig.scene is not None:
         from fringescan.devices.virtual import VirtualRig
 
-        scene = rig.scene
-        rig._reference_scene = scene
-        plane = VirtualRig("plane", scene.config, rng=getattr(scene, "seed", 0))
-        plane.seed = getattr(scene, "seed", 0)
-        rig.context.scene = plane
-        for dev in rig.devices():
-            if getattr(dev, "rig", None) is scene:
-                dev.rig = plane
+        own = rig.context.scene
+        plane = VirtualRig("plane", own.config, rng=getattr(own, "seed", 0))
+        plane.seed = getattr(own, "seed", 0)
+        rig.set_scene(plane)
         return
     if ask is None or not ask("Place the flat reference plane where the object stands, "
                               "then confirm"):
         raise CaptureError("the reference plane was not placed; the capture stopped")
-
-
-def _end_reference(rig) -> None:
-    scene = getattr(rig, "_reference_scene", None)
-    if scene is None:
-        return
-    plane = rig.context.scene
-    rig.context.scene = scene
-    for dev in rig.devices():
-        if getattr(dev, "rig", None) is plane:
-            dev.rig = scene
-    rig._reference_scene = None

@@ -319,6 +319,25 @@ class Rig:
         """The virtual scene (:class:`~fringescan.devices.virtual.VirtualRig`) or None."""
         return self.context.scene
 
+    def set_scene(self, scene: Any) -> Any:
+        """Put another virtual scene in front of the rig (the reference plane, a board pose);
+        returns the rig's own scene, which :meth:`restore_scene` brings back."""
+        current = self.context.scene
+        if getattr(self, "_own_scene", None) is None:
+            self._own_scene = current
+        self.context.scene = scene
+        for dev in self.devices():
+            if getattr(dev, "rig", None) is current:  # the virtual devices render the scene
+                dev.rig = scene
+        return self._own_scene
+
+    def restore_scene(self) -> None:
+        """Bring back the scene the rig was built with (no-op if it was never replaced)."""
+        own = getattr(self, "_own_scene", None)
+        if own is not None:
+            self.set_scene(own)
+            self._own_scene = None
+
     @property
     def name(self) -> str:
         return str(self.spec.get("name") or (self.path.stem if self.path else "rig"))

@@ -470,3 +470,61 @@ class ScreenProjector(Projector):
             self._stop()
         except Exception:  # noqa: BLE001 - interpreter shutdown
             pass
+
+
+# --------------------------------------------------------------------------- virtual displays
+def start_virtual_display(screens: Sequence[tuple[int, int]] = ((1280, 1024), (1920, 1080)),
+                          timeout_s: float = 20.0) -> tuple[str, subprocess.Popen]:
+    """Start a private Xvfb with these screens on a free display number.
+
+    For the emulated rig and the tests: the screen projector on screen 1 of a
+    display nobody looks at. ``-displayfd`` lets the server pick the number, so
+    parallel runs never collide; it listens on no TCP port.
+
+    Returns
+    -------
+    display, process
+        ``":N"`` and the server (terminate it when done; :func:`stop_virtual_display`).
+
+    Raises
+    ------
+    DeviceError
+        Xvfb is not installed or did not start (its error output is named).
+    """
+    import select
+    import shutil
+
+    if shutil.which("Xvfb") is None:
+        raise DeviceError("Xvfb is not installed (Debian: apt install xvfb)")
+    read_fd, write_fd = os.pipe()
+    cmd = ["Xvfb", "-displayfd", str(write_fd), "-nolisten", "tcp", "-noreset"]
+    for k, (w, h) in enumerate(screens):
+        cmd += ["-screen", str(k), f"{int(w)}x{int(h)}x24"]
+    proc = subprocess.Popen(cmd, pass_fds=(write_fd,), stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE)
+    os.close(write_fd)
+    number = b""
+    deadline = time.monotonic() + timeout_s
+    while not number.endswith(b"\n") and time.monotonic() < deadline:
+        ready, _, _ = select.select([read_fd], [], [], 0.5)
+        if ready:
+            chunk = os.read(read_fd, 16)
+            if not chunk:
+                break
+            number += chunk
+    os.close(read_fd)
+    if not number.strip():
+        proc.kill()
+        err = proc.communicate(timeout=5)[1][-500:]
+        raise DeviceError(f"Xvfb did not start: {err!r}")
+    return f":{int(number)}", proc
+
+
+def stop_virtual_display(proc: subprocess.Popen) -> None:
+    """Stop a server of :func:`start_virtual_display` (terminate, then kill)."""
+    proc.terminate()
+    try:
+        proc.wait(5)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait(5)
