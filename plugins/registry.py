@@ -99,7 +99,9 @@ class Registry:
             obj = ep.load()
             if not (isinstance(obj, type) or isinstance(obj, (list, tuple))) and callable(obj):
                 obj = obj()
-        except Exception as exc:  # a broken plugin must never be fatal
+        except KeyboardInterrupt:
+            raise
+        except BaseException as exc:  # noqa: BLE001 - a broken plugin (even SystemExit) is not fatal
             self._error(name, f"{type(exc).__name__}: {exc}")
             return 0
         items = obj if isinstance(obj, (list, tuple)) else [obj]
@@ -145,7 +147,9 @@ def discover(group: str = GROUP) -> Registry:
     except Exception as exc:  # broken metadata of some distribution
         reg._error(group, f"cannot list entry points: {type(exc).__name__}: {exc}")
         return reg
-    for ep in sorted(eps, key=lambda e: (e.name != "builtin", e.name)):
+    # fringescan's own entry points first: a plugin cannot take a built-in type name by
+    # sorting earlier (the clash is recorded in errors instead).
+    for ep in sorted(eps, key=lambda e: (not e.value.startswith("fringescan."), e.name)):
         reg.load_entry_point(ep)
     return reg
 
