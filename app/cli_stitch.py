@@ -30,10 +30,15 @@ def _guarded(func: Any) -> Any:
     """Turn the errors a user can act on into one line and exit status 2."""
 
     def run(args: argparse.Namespace) -> int:
+        from fringescan.processing.locking import session_lock
         from fringescan.processing.session import SessionError
 
         try:
-            return int(func(args) or 0)
+            if not Path(args.session).is_dir():
+                raise SessionError(f"no session folder at {args.session}")
+            # One writer at a time: a second command on the session is refused by name.
+            with session_lock(args.session, f"fringescan {args.command}"):
+                return int(func(args) or 0)
         except (SessionError, FileNotFoundError, ValueError, OSError, KeyError) as exc:
             return _fail(str(exc).strip("'\""))
 
@@ -178,7 +183,8 @@ def add_commands(subparsers: Any) -> None:
     e.add_argument("--format", required=True, choices=["stl", "ply", "obj", "glb", "step"],
                    help="file format")
     e.add_argument("--output", default=None,
-                   help="output file (default: SESSION/model/mesh.FORMAT)")
+                   help="output file (default: SESSION/model/mesh.FORMAT, mesh_export.ply for "
+                        "PLY; never over the session's frames, manifest, calibration or model)")
     e.add_argument("--step-triangles", type=int, default=5000,
                    help="STEP: decimate to this many triangles first (default 5000)")
     e.add_argument("--texture-size", type=int, default=0, metavar="PX",

@@ -293,7 +293,9 @@ def file_sha256(path: str | os.PathLike) -> str:
 
 def write_provenance(path: str | os.PathLike, *, graph: Any = None, parameters: Any = None,
                      calibration: Any = None, frame_hashes: Any = None,
-                     extra: Any = None, companions: Any = None) -> Path:
+                     extra: Any = None, companions: Any = None,
+                     sidecar: str | os.PathLike | None = None, name: str | None = None,
+                     companion_names: dict | None = None) -> Path:
     """Write the provenance sidecar ``<path>.json`` of an exported file (atomically).
 
     Parameters
@@ -306,6 +308,10 @@ def write_provenance(path: str | os.PathLike, *, graph: Any = None, parameters: 
     companions : sequence of path, optional
         Files written with it (OBJ's MTL and texture PNG), recorded as
         ``{"companion_files": {name: sha256}}``.
+    sidecar, name, companion_names : optional
+        Where to write the sidecar (default ``<path>.json``), and the names to
+        record when ``path`` and the companions are staged temporaries of a
+        :class:`~fringescan.processing.transaction.Transaction`.
 
     Returns
     -------
@@ -313,14 +319,16 @@ def write_provenance(path: str | os.PathLike, *, graph: Any = None, parameters: 
         The sidecar's path.
     """
     path = Path(path)
+    names = {Path(k): v for k, v in (companion_names or {}).items()}
     doc = {"format": "fringescan-provenance", "version": 1,
            "software": {"name": "fringescan", "version": _software_version()},
-           "file": path.name, "sha256": file_sha256(path), "graph": graph,
+           "file": name or path.name, "sha256": file_sha256(path), "graph": graph,
            "parameters": parameters, "calibration": calibration,
            "raw_frames_sha256": frame_hashes, "extra": extra}
     if companions:
-        doc["companion_files"] = {Path(c).name: file_sha256(c) for c in companions}
-    side = path.with_name(path.name + ".json")
+        doc["companion_files"] = {names.get(Path(c), Path(c).name): file_sha256(c)
+                                  for c in companions}
+    side = Path(sidecar) if sidecar is not None else path.with_name(path.name + ".json")
     atomic_write_bytes(side, json.dumps(doc, indent=1, default=_json_default).encode())
     return side
 
@@ -535,38 +543,51 @@ def export_mesh(path: str | os.PathLike, mesh: Mesh, fmt: str | None = None, *,
         raise ValueError(f"a texture can be exported only to OBJ or GLB, not '{fmt}'; "
                          "use texture=False (PLY keeps the vertex colours)")
     _check_target(path)
+    from fringescan.processing.transaction import Transaction
+
+    # The file, its companions and its sidecar appear together or not at all: each is
+    # staged under a temporary name and the set is committed by one journal.
     written = [path]
-    if texture:
-        tmesh = atlas if atlas is not None else texture_atlas(mesh, size_px=texture_size_px)
-        if fmt == "glb":
-            atomic_write_bytes(path, textured_glb_bytes(tmesh))
+    with Transaction(path.parent) as tx:
+        if texture:
+            tmesh = atlas if atlas is not None else texture_atlas(mesh, size_px=texture_size_px)
+            if fmt == "glb":
+                atomic_write_bytes(tx.stage(path), textured_glb_bytes(tmesh))
+            else:
+                mtl, png = path.with_suffix(".mtl"), path.with_suffix(".png")
+                atomic_write_bytes(tx.stage(png), png_bytes(tmesh.image))
+                atomic_write_bytes(tx.stage(mtl), (
+                    "newmtl fringescan\nKa 1 1 1\nKd 1 1 1\nKs 0 0 0\nd 1\n"
+                    f"illum 1\nmap_Kd {png.name}\n").encode())
+                atomic_write_bytes(tx.stage(path), textured_obj_text(tmesh, mtl.name).encode())
+                written += [mtl, png]
+        elif fmt == "stl":
+            atomic_write_bytes(tx.stage(path), stl_bytes(mesh))
+        elif fmt == "ply":
+            atomic_write_bytes(tx.stage(path), ply_bytes(mesh))
+        elif fmt == "glb":
+            atomic_write_bytes(tx.stage(path), glb_bytes(mesh))
+        elif fmt == "obj":
+            mtl = path.with_suffix(".mtl")
+            atomic_write_bytes(tx.stage(mtl),
+                               b"newmtl fringescan\nKa 1 1 1\nKd 0.8 0.8 0.8\nKs 0 0 0\nd 1\n")
+            atomic_write_bytes(tx.stage(path), obj_text(mesh, mtl.name).encode())
+            written.append(mtl)
         else:
-            mtl, png = path.with_suffix(".mtl"), path.with_suffix(".png")
-            atomic_write_bytes(png, png_bytes(tmesh.image))
-            atomic_write_bytes(mtl, ("newmtl fringescan\nKa 1 1 1\nKd 1 1 1\nKs 0 0 0\nd 1\n"
-                                     f"illum 1\nmap_Kd {png.name}\n").encode())
-            atomic_write_bytes(path, textured_obj_text(tmesh, mtl.name).encode())
-            written += [mtl, png]
-    elif fmt == "stl":
-        atomic_write_bytes(path, stl_bytes(mesh))
-    elif fmt == "ply":
-        atomic_write_bytes(path, ply_bytes(mesh))
-    elif fmt == "glb":
-        atomic_write_bytes(path, glb_bytes(mesh))
-    elif fmt == "obj":
-        mtl = path.with_suffix(".mtl")
-        atomic_write_bytes(mtl, b"newmtl fringescan\nKa 1 1 1\nKd 0.8 0.8 0.8\nKs 0 0 0\nd 1\n")
-        atomic_write_bytes(path, obj_text(mesh, mtl.name).encode())
-        written.append(mtl)
-    else:
-        write_step(path, mesh)
-    prov = dict(provenance or {})
-    prov.setdefault("companions", written[1:])
-    if texture:
-        extra = prov.get("extra")
-        extra = dict(extra) if isinstance(extra, dict) else {"extra": extra} if extra else {}
-        prov["extra"] = {**extra,
-                         "texture": {"size_px": int(texture_size_px), "gutter_px": 2,
-                                     "method": "UVAtlas + barycentric bake"}}
-    written.append(write_provenance(path, **prov))
+            write_step(tx.stage(path), mesh)
+        staged = dict((final, tmp) for tmp, final in tx.parts)
+        prov = dict(provenance or {})
+        prov.setdefault("companions", written[1:])
+        prov["companions"] = [staged.get(Path(c), c) for c in prov["companions"]]
+        if texture:
+            extra = prov.get("extra")
+            extra = dict(extra) if isinstance(extra, dict) else {"extra": extra} if extra else {}
+            prov["extra"] = {**extra,
+                             "texture": {"size_px": int(texture_size_px), "gutter_px": 2,
+                                         "method": "UVAtlas + barycentric bake"}}
+        side = path.with_name(path.name + ".json")
+        write_provenance(staged[path], **prov, sidecar=tx.stage(side), name=path.name,
+                         companion_names={staged.get(Path(c), Path(c)): Path(c).name
+                                          for c in written[1:]})
+    written.append(side)
     return written

@@ -19,6 +19,7 @@ Lengths are mm, angles degrees where the name says ``_deg``.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 from pathlib import Path
@@ -226,21 +227,55 @@ def mesh_session(session_path: str | os.PathLike, *, depth: int = 8, trim: float
             col, gain = stretch_colours(col, white=colour_white)
         mesh.vertex_colors = np.nan_to_num(col, nan=0.5)
     paths = model_paths(session_path)
-    atomic_write_bytes(paths["mesh"], ply_bytes(mesh))
+    data = ply_bytes(mesh)
     props = mesh_properties(mesh)
     props["parameters"] = {"depth": depth, "trim": trim, "voxel_mm": voxel_mm,
                            "smooth": smooth, "triangles": triangles,
                            "colour_white": colour_white}
     props["colour_gain"] = gain
-    atomic_write_text(paths["mesh_info"], json.dumps(props, indent=1))
+    # mesh.json names the mesh it describes: a reader can tell a torn pair.
+    props["mesh_sha256"] = hashlib.sha256(data).hexdigest()
+    from fringescan.processing.transaction import Transaction
+
+    with Transaction(paths["mesh"].parent) as tx:  # the pair appears together or not at all
+        atomic_write_bytes(tx.stage(paths["mesh"]), data)
+        atomic_write_text(tx.stage(paths["mesh_info"]), json.dumps(props, indent=1))
     progress.update(1.0, f"mesh: {props['triangles']} triangles")
     return props
+
+
+def check_model(session_path: str | os.PathLike) -> list[Path]:
+    """Repair an interrupted model write and refuse a torn mesh/metadata pair.
+
+    Rolls forward (or cleans up) the interrupted transactions of ``model/``
+    (:func:`~fringescan.processing.transaction.recover`) and checks that
+    ``mesh.json`` describes ``mesh.ply`` (its ``mesh_sha256``). Returns the files
+    a repair completed.
+
+    Raises
+    ------
+    ValueError
+        ``mesh.json`` belongs to another mesh (written apart by an older
+        fringescan and interrupted): mesh again.
+    """
+    from fringescan.processing.transaction import recover
+
+    paths = model_paths(session_path)
+    repaired = recover(paths["mesh"].parent)
+    mesh, info = paths["mesh"], paths["mesh_info"]
+    if mesh.is_file() and info.is_file():
+        want = json.loads(info.read_text(encoding="utf-8")).get("mesh_sha256")
+        if want is not None and want != hashlib.sha256(mesh.read_bytes()).hexdigest():
+            raise ValueError(f"{info.name} does not describe {mesh.name} (a write was "
+                             f"interrupted): run `fringescan mesh {session_path}` again")
+    return repaired
 
 
 def _read_mesh(session_path: str | os.PathLike) -> Any:
     from fringescan.processing.meshing import Mesh
 
     src = model_paths(session_path)["mesh"]
+    check_model(session_path)
     if not src.is_file():
         raise FileNotFoundError(f"{src} is missing; run `fringescan mesh {session_path}` first")
     import open3d as o3d
@@ -280,7 +315,9 @@ def export_session_mesh(session_path: str | os.PathLike, fmt: str,
         After :func:`mesh_session`.
     fmt : {"stl", "ply", "obj", "glb", "step"}
     output : path, optional
-        Default ``model/mesh.<fmt>``.
+        Default ``model/mesh.<fmt>`` (``model/mesh_export.ply`` for PLY: the model's
+        own ``mesh.ply`` is an input). Refused inside the session's frames, results,
+        manifest or calibration, and over the model's mesh, metadata and registration.
     step_triangles : int
         STEP: decimate to this many triangles first (one B-rep face each).
     texture_size_px : int
@@ -308,13 +345,20 @@ def export_session_mesh(session_path: str | os.PathLike, fmt: str,
     texture = int(texture_size_px) > 0
     if texture and fmt not in ("obj", "glb"):
         raise ValueError(f"a texture size applies to OBJ and GLB only, not {fmt}")
+    paths = model_paths(session_path)
+    # Beside the mesh under its own name; a PLY export must not replace the model's mesh.
+    default = paths["mesh"].with_name("mesh_export.ply" if fmt == "ply" else f"mesh.{fmt}")
+    out = Path(output) if output else default
+    from fringescan.processing.locking import check_output_path
+
+    check_output_path(session_path, out, inputs=[paths["mesh"], paths["mesh_info"],
+                                                 paths["registration"]])
     mesh = _read_mesh(session_path)
     if texture and mesh.vertex_colors is None:
         raise ValueError(f"{model_paths(session_path)['mesh']} has no vertex colours to bake "
                          "into a texture; mesh views with colour, or export without a texture")
     if fmt == "step":
         mesh = decimate_mesh(mesh, step_triangles)
-    out = Path(output) if output else model_paths(session_path)["mesh"].with_suffix("." + fmt)
     prov = _provenance(session_path, {"format": fmt, "step_triangles": step_triangles,
                                       "texture_size_px": int(texture_size_px)})
     return export_mesh(out, mesh, fmt, texture=texture,

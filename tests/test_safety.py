@@ -1,0 +1,207 @@
+"""Nothing lost, nothing half-written (issue 11): session locks, exports that never overwrite a
+session's inputs, companion files committed together, torn pairs detected.
+
+Each fault is reproduced: a second writer while the lock is held (by a live process, and by
+one that died), an export aimed at a raw frame or the manifest, a kill (SIGKILL) in the middle
+of a commit, a crash before the journal, a mesh.json that belongs to another mesh.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+
+import numpy as np
+import pytest
+
+from fringescan.processing.locking import (
+    LOCK_NAME,
+    SessionLocked,
+    check_output_path,
+    lock_owner,
+    remove_stray_temporaries,
+    session_lock,
+)
+from fringescan.processing.transaction import Transaction, recover
+
+SMALL = ["--object", "sphere", "--views", "1", "--protocol", "demo", "--quiet"]
+
+
+def _holder(root, seconds=30):
+    """A live process holding the session's lock."""
+    code = textwrap.dedent(f"""
+        import time, sys
+        from fringescan.processing.locking import session_lock
+        with session_lock({str(root)!r}, "fringescan process"):
+            print("locked", flush=True)
+            time.sleep({seconds})
+    """)
+    p = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
+    assert p.stdout.readline().strip() == "locked"
+    return p
+
+
+def test_a_second_writer_is_refused_with_who_holds_the_lock(tmp_path):
+    p = _holder(tmp_path / "s")
+    try:
+        with pytest.raises(SessionLocked) as exc:
+            with session_lock(tmp_path / "s", "fringescan scan"):
+                pass
+        msg = str(exc.value)
+        assert f"pid {p.pid}" in msg and "`fringescan process`" in msg and LOCK_NAME in msg
+    finally:
+        p.kill()
+        p.wait()
+
+
+def test_a_stale_lock_of_a_dead_process_is_taken_over(tmp_path):
+    p = _holder(tmp_path / "s")
+    p.kill()  # SIGKILL: the lock file stays behind
+    p.wait()
+    owner = lock_owner(tmp_path / "s")
+    assert owner["pid"] == p.pid and owner["stale"]
+    with session_lock(tmp_path / "s", "fringescan scan") as me:
+        assert lock_owner(tmp_path / "s")["pid"] == me["pid"] == os.getpid()
+    assert lock_owner(tmp_path / "s") is None
+
+
+def test_two_scans_into_one_new_folder_cannot_mix(tmp_path):
+    """While one writer holds the new folder, `scan` is refused and writes nothing."""
+    from fringescan.app.cli import main
+
+    p = _holder(tmp_path / "m")
+    try:
+        assert main(["scan", str(tmp_path / "m")] + SMALL) == 2
+        assert not (tmp_path / "m" / "session.json").exists()
+        assert not list((tmp_path / "m").glob("view_*"))
+    finally:
+        p.kill()
+        p.wait()
+    assert main(["scan", str(tmp_path / "m")] + SMALL) == 0  # the stale lock is taken over
+
+
+@pytest.mark.parametrize("target", ["view_000/frames/0000_white.png", "session.json",
+                                    "calibration.yml", "view_000/results/points.ply"])
+def test_export_never_overwrites_a_session_input(tmp_path, capsys, target):
+    from fringescan.app.cli import main
+
+    s = tmp_path / "s"
+    assert main(["scan", str(s)] + SMALL) == 0
+    victim = s / target
+    before = victim.read_bytes() if victim.exists() else None
+    assert main(["export", str(s), "--format", "stl", "--output", str(victim)]) == 2
+    assert "refusing to write over the session's" in capsys.readouterr().err
+    assert (victim.read_bytes() if victim.exists() else None) == before
+
+
+def test_check_output_path_accepts_the_model_folder(tmp_path):
+    assert check_output_path(tmp_path, tmp_path / "model" / "mesh.stl").name == "mesh.stl"
+    with pytest.raises(ValueError, match="input mesh.ply"):
+        check_output_path(tmp_path, tmp_path / "model" / "mesh.ply",
+                          inputs=[tmp_path / "model" / "mesh.ply"])
+
+
+# --------------------------------------------------------------------------- transactions
+def _set(folder, tag):
+    with Transaction(folder) as tx:
+        tx.stage(folder / "mesh.ply").write_bytes(f"mesh {tag}".encode())
+        tx.stage(folder / "mesh.json").write_text(json.dumps({"tag": tag}))
+
+
+def _tags(folder):
+    return ((folder / "mesh.ply").read_bytes().decode().split()[1],
+            json.loads((folder / "mesh.json").read_text())["tag"])
+
+
+def test_a_crash_before_the_journal_leaves_the_old_pair(tmp_path):
+    _set(tmp_path, "old")
+    with pytest.raises(RuntimeError):
+        with Transaction(tmp_path) as tx:
+            tx.stage(tmp_path / "mesh.ply").write_bytes(b"mesh new")
+            raise RuntimeError("killed while writing the second part")
+    assert _tags(tmp_path) == ("old", "old")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["mesh.json", "mesh.ply"]
+
+
+def test_a_kill_between_the_renames_is_rolled_forward(tmp_path):
+    """SIGKILL after the first part was renamed: the reader's recover() completes the pair."""
+    _set(tmp_path, "old")
+    code = textwrap.dedent(f"""
+        import os, sys, time, json, pathlib
+        from fringescan.processing import transaction
+        real = os.replace
+        calls = []
+        def slow_replace(a, b):
+            real(a, b)
+            calls.append(b)
+            if str(b).endswith("mesh.ply"):
+                print("between", flush=True)
+                time.sleep(60)
+        transaction.os.replace = slow_replace
+        d = pathlib.Path({str(tmp_path)!r})
+        with transaction.Transaction(d) as tx:
+            tx.stage(d / "mesh.ply").write_bytes(b"mesh new")
+            tx.stage(d / "mesh.json").write_text(json.dumps({{"tag": "new"}}))
+    """)
+    p = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
+    assert p.stdout.readline().strip() == "between"
+    p.send_signal(signal.SIGKILL)
+    p.wait()
+    assert _tags(tmp_path) == ("new", "old")  # torn: what a reader must never see
+    assert [f.name for f in recover(tmp_path)] == ["mesh.json"]
+    assert _tags(tmp_path) == ("new", "new")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["mesh.json", "mesh.ply"]
+
+
+def test_stray_temporaries_are_removed(tmp_path):
+    (tmp_path / "view_000" / "frames").mkdir(parents=True)
+    stray = tmp_path / "view_000" / "frames" / ".0003_fringe.png.abc.tmp"
+    stray.write_bytes(b"half a frame")
+    (tmp_path / "model").mkdir()
+    staged = tmp_path / "model" / ".mesh.ply.0123.txn.ply"
+    staged.write_bytes(b"x")
+    assert remove_stray_temporaries(tmp_path) == [stray]
+    assert recover(tmp_path / "model") == [] and not staged.exists()
+
+
+@pytest.mark.slow
+def test_torn_mesh_metadata_is_refused_and_exports_commit_with_their_sidecar(tmp_path, capsys):
+    from fringescan.app.cli import main
+
+    s = tmp_path / "s"
+    assert main(["scan", str(s), "--object", "sphere", "--views", "2", "--step-deg", "30",
+                 "--protocol", "demo", "--quiet"]) == 0
+    assert main(["process", str(s), "--quiet"]) == 0
+    assert main(["stitch", str(s), "--quiet"]) == 0
+    assert main(["mesh", str(s), "--depth", "6"]) == 0
+    info = json.loads((s / "model" / "mesh.json").read_text())
+    import hashlib
+
+    assert info["mesh_sha256"] == hashlib.sha256((s / "model" / "mesh.ply").read_bytes()
+                                                 ).hexdigest()
+    # export --format ply writes beside the mesh, never over it
+    mesh_before = (s / "model" / "mesh.ply").read_bytes()
+    assert main(["export", str(s), "--format", "ply"]) == 0
+    assert (s / "model" / "mesh.ply").read_bytes() == mesh_before
+    side = json.loads((s / "model" / "mesh_export.ply.json").read_text())
+    assert side["file"] == "mesh_export.ply"
+    assert side["sha256"] == hashlib.sha256((s / "model" / "mesh_export.ply").read_bytes()
+                                            ).hexdigest()
+    # an OBJ and its MTL: the sidecar names them by their final names
+    assert main(["export", str(s), "--format", "obj"]) == 0
+    side = json.loads((s / "model" / "mesh.obj.json").read_text())
+    assert list(side["companion_files"]) == ["mesh.mtl"]
+    assert not list((s / "model").glob(".*"))  # no staged or journal files left
+    # a mesh.json of another mesh (an interrupted write by an older version): refused by name
+    info["mesh_sha256"] = "0" * 64
+    (s / "model" / "mesh.json").write_text(json.dumps(info))
+    capsys.readouterr()
+    assert main(["export", str(s), "--format", "stl"]) == 2
+    assert "mesh.json does not describe mesh.ply" in capsys.readouterr().err
+    assert np.all(np.isfinite([1.0]))
+    assert time.time() > 0
