@@ -100,6 +100,24 @@ def session_calibration(rig):
 
 
 def cmd_scan(args: argparse.Namespace) -> int:
+    """``scan`` under the session's write lock (one writer; stray temporaries of a killed
+    writer removed before a resume)."""
+    from fringescan.processing.locking import remove_stray_temporaries, session_lock
+    from fringescan.processing.session import SessionError
+
+    out = Path(args.output)
+    if (args.resume or args.rescan is not None) and not out.is_dir():
+        raise SessionError(f"no session folder at {out}")
+    with session_lock(out, "fringescan scan"):
+        if args.resume or args.rescan is not None:
+            stray = remove_stray_temporaries(out)
+            if stray:
+                print(f"removed {len(stray)} unfinished temporary files of an interrupted "
+                      "write", file=sys.stderr)
+        return _cmd_scan(args)
+
+
+def _cmd_scan(args: argparse.Namespace) -> int:
     from fringescan.devices.capture import capture_session
     from fringescan.devices.rig import build_rig, load_rig_file, virtual_rig_spec
     from fringescan.devices.virtual import available_meshes
@@ -194,13 +212,41 @@ def _load_graph(name_or_path: str):
 
 
 def cmd_process(args: argparse.Namespace) -> int:
-    import numpy as np
+    """``process`` under the session's write lock (a scan or another process is refused)."""
+    from fringescan.processing.locking import session_lock
+    from fringescan.processing.session import SessionError
 
+    if not Path(args.session).is_dir():
+        raise SessionError(f"no session folder at {args.session}")
+    from fringescan.processing.locking import remove_stray_temporaries
+
+    with session_lock(args.session, "fringescan process"):
+        remove_stray_temporaries(args.session)  # a killed writer's, now that we hold the lock
+        return _cmd_process(args)
+
+
+def _cmd_process(args: argparse.Namespace) -> int:
+    from fringescan.plugins.builtin import (
+        MIN_VALID_FRACTION,
+        apply_reference_plane,
+        check_graph_outputs,
+        graph_needs_calibration,
+        process_view,
+        quality_text,
+        session_calibration,
+    )
     from fringescan.processing.session import Session
 
     session = Session.open(args.session)
-    graph_name = args.graph or _default_graph_for(session)
-    views = session.view_indices if not args.views else [int(v) for v in args.views.split(",")]
+    if args.outputs == "phase" and args.graph:
+        return _fail("--outputs phase runs the built-in 'phase-only' graph; leave out --graph "
+                     f"{args.graph} (or put the phase outputs into your graph's outputs)")
+    graph_name = args.graph or _default_graph_for(session, args.outputs)
+    try:
+        views = (session.view_indices if not args.views
+                 else [int(v) for v in args.views.split(",")])
+    except ValueError:
+        return _fail(f"--views expects comma-separated view indices, got '{args.views}'")
     unknown = [v for v in views if v not in session.view_indices]
     if unknown:
         return _fail(f"views {unknown} are not in this session (views: {session.view_indices})")
@@ -220,40 +266,51 @@ def cmd_process(args: argparse.Namespace) -> int:
             and "reference" not in session.manifest:
         return _fail(f"graph {gpath.name} needs a reference-plane view; capture one with "
                      "`fringescan scan ... --reference-plane`")
-    from fringescan.plugins.builtin import apply_reference_plane
-
+    if graph_needs_calibration(graph) and session_calibration(session) is None:
+        cal_name = session.manifest.get("calibration", "calibration.yml")
+        why = ('its manifest says "calibration": null' if cal_name is None
+               else f"{cal_name} is missing")
+        return _fail(f"graph {gpath.name} triangulates points and needs a calibration, but "
+                     f"{args.session} has none ({why}): get the phase maps with `fringescan "
+                     f"process {args.session} --outputs phase`, or add the rig's calibration")
+    problems = check_graph_outputs(graph)
+    if problems:
+        return _fail(f"graph {gpath.name}: " + "\n  ".join(problems))
     apply_reference_plane(graph, session.manifest)
     status = _apply_sets(graph, args.set)
     if status:
         return status
+    problems = graph.validate()
+    if problems:
+        return _fail(f"graph {gpath.name} is not valid:\n  " + "\n  ".join(problems))
     t0 = time.time()
+    bad = []
     for v in views:
-        for n in sources:
-            graph.set_param(n, "path", str(Path(args.session)))
-            if not graph.params(n).get("reference"):
-                graph.set_param(n, "view", int(v))
-        problems = graph.validate()
-        if problems:
-            return _fail(f"graph {gpath.name} is not valid:\n  " + "\n  ".join(problems))
         bar = TqdmProgress(f"process view {v}", disable=args.quiet)
-        results = graph.execute(progress=bar)
-        bar.close()
-        written = [val for outs in results.values() for key, val in outs.items()
-                   if key == "path" and val]
-        # Declared image results (a height map, a phase map) go beside the frames.
-        for ref in graph.outputs:
-            node_id, port = ref.split(".", 1)
-            value = results.get(node_id, {}).get(port)
-            if isinstance(value, np.ndarray) and value.ndim == 2:
-                written.append(session.write_result_image(v, f"{node_id}_{port}", value))
-        npts = [outs.get("n_points") for outs in results.values() if "n_points" in outs]
-        print(f"view {v}: " + ", ".join(str(w) for w in written)
-              + (f" ({npts[0]} points)" if npts else ""))
+        try:
+            out = process_view(graph, args.session, v, progress=bar)
+        finally:
+            bar.close()
+        print(f"view {v}: {quality_text(out['quality'])}")
+        for path in out["paths"]:
+            print(f"  wrote {path}")
+        if out["problem"]:
+            bad.append((v, out["problem"]))
+            print(f"{'warning' if args.keep_invalid else 'error'}: view {v}: {out['problem']}",
+                  file=sys.stderr)
     print(f"processed {len(views)} views in {time.time() - t0:.1f} s with graph {gpath.name}")
+    if bad and not args.keep_invalid:
+        first = bad[0]
+        return _fail(f"{len(bad)} of {len(views)} views have an empty or mostly invalid result "
+                     f"(view {first[0]}: {first[1]}); below {100 * MIN_VALID_FRACTION:g} % "
+                     "valid a view is an error: check its frames with `fringescan check "
+                     f"{args.session}`, or keep such results with --keep-invalid")
     return 0
 
 
-def _default_graph_for(session) -> str:
+def _default_graph_for(session, outputs: str = "points") -> str:
+    if outputs == "phase":
+        return "phase-only"
     method = session.manifest.get("protocol", {}).get("method", "phase-shift")
     return "fft-single" if method == "fft" else "thesis-sculpture"
 
@@ -300,10 +357,13 @@ def cmd_run(args: argparse.Namespace) -> int:
     t0 = time.time()
     results = graph.execute(progress=bar)
     bar.close()
+    from fringescan.plugins.builtin import quality_text, view_quality
+
     for node_id, outs in results.items():
         shown = {k: v for k, v in outs.items() if isinstance(v, (str, int, float))}
         if shown:
             print(f"{node_id}: {shown}")
+    print(f"quality: {quality_text(view_quality(graph, results))}")
     print(f"ran {len(results)} nodes in {time.time() - t0:.1f} s")
     return 0
 
@@ -395,6 +455,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--set", action="append", metavar="NODE.PARAM=VALUE",
                    help="override a graph parameter, e.g. height.L=1100 (mm); repeatable; "
                         "see `fringescan nodes` for every parameter and its unit")
+    p.add_argument("--outputs", choices=("points", "phase"), default="points",
+                   help="points: the default graph (needs a calibration); phase: wrapped and "
+                        "unwrapped phase and the projector coordinate as float32 TIFF in "
+                        "results/ (graph phase-only; no calibration needed)")
+    p.add_argument("--keep-invalid", action="store_true",
+                   help="keep going with exit status 0 when a view's result is empty or "
+                        "mostly invalid (under 5 %% of the lit area); it is still reported")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_process)
 
@@ -425,10 +492,27 @@ def _version() -> str:
     return f"fringescan {__version__}"
 
 
+def _interrupted_message(args: argparse.Namespace) -> str:
+    """What Ctrl-C kept, and how to go on, in one line."""
+    cmd = getattr(args, "command", "") or "command"
+    where = getattr(args, "session", None) or getattr(args, "output", None) or ""
+    again = " ".join(getattr(args, "argv", None) or [cmd])
+    if cmd == "process":
+        kept = ("the views processed before are kept and the one in progress is unchanged "
+                "(every result is written whole or not at all)")
+    elif cmd in ("stitch", "mesh", "export"):
+        kept = "nothing was half-written: the model files are the previous ones"
+    else:
+        kept = "nothing was half-written"
+    return (f"interrupted: {kept}; continue with: fringescan {again}"
+            if where else f"interrupted: {kept}")
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``fringescan`` command."""
     parser = build_parser()
     args = parser.parse_args(argv)
+    args.argv = list(sys.argv[1:] if argv is None else argv)
     if not getattr(args, "func", None):
         parser.print_help()
         return EXIT_USAGE
@@ -437,6 +521,9 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         return int(args.func(args) or 0)
+    except KeyboardInterrupt:
+        print("\n" + _interrupted_message(args), file=sys.stderr)
+        return 130
     except (SessionError, OSError, ValueError, DeviceError) as exc:
         return _fail(str(exc))
     except Exception as exc:  # graph errors name the failing node

@@ -27,7 +27,7 @@ IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp", ".pgm")
 
 __all__ = ["add_commands", "cmd_acceptance", "cmd_camera", "cmd_stereo", "cmd_procam",
            "cmd_check", "cmd_gamma", "cmd_virtual", "cmd_reference_plane", "cmd_turntable",
-           "cmd_capture", "cmd_latency"]
+           "cmd_capture", "cmd_latency", "cmd_import", "measure_rig_response"]
 
 
 def _fail(msg: str) -> int:
@@ -234,7 +234,132 @@ def cmd_check(args: argparse.Namespace) -> int:
 
 # --------------------------------------------------------------------------- virtual
 def cmd_gamma(args: argparse.Namespace) -> int:
-    """Measure and correct the projector gamma on the virtual rig."""
+    """Measure the projector gamma with a rig (``--rig``), or demonstrate it on the virtual rig."""
+    if args.rig:
+        return _gamma_rig(args)
+    if args.output:
+        raise ValueError("--output needs --rig (the virtual demonstration saves nothing)")
+    return _gamma_virtual(args)
+
+
+def measure_rig_response(rig, n_levels: int = 18, *, progress=None):
+    """Project a uniform gray ramp with an open rig and fit the camera-seen response.
+
+    Each level is shown and grabbed through the capture loop's own step
+    (:func:`fringescan.devices.capture._take`: latency, settle, flush, grab,
+    :func:`~fringescan.devices.capture.check_frame`, retries).
+
+    Parameters
+    ----------
+    rig : fringescan.devices.rig.Rig
+        Opened.
+    n_levels : int
+        Ramp levels (>= 4) on the projector's own level grid.
+
+    Returns
+    -------
+    (ProjectorResponse, (n_levels, H, W) float64 ramp images, (H, W) bool pixels used)
+
+    Raises
+    ------
+    ValueError
+        Too few levels, or no pixel lit well enough to fit (the fix in the message).
+    fringescan.devices.capture.CaptureError
+        A level's frame failed its checks (named).
+    """
+    from types import SimpleNamespace
+
+    import numpy as np
+
+    from fringescan.devices.capture import CaptureReport, _take, choose_exposure
+    from fringescan.devices.virtual import frame_seed
+    from fringescan.processing.gamma import fit_response, ramp_levels
+    from fringescan.processing.patterns import projector_timing
+
+    cam, proj = rig.camera, rig.projector
+    pbits = min(int(proj.bit_depth), 16)
+    levels = ramp_levels(n_levels, pbits)
+    timing = SimpleNamespace(timing=lambda: projector_timing(min(pbits, 14)))
+    cam.exposure_ms = choose_exposure(rig, timing)
+    w, h = cam.resolution
+    shape, bits = (int(h), int(w)), int(cam.bit_depth)
+    seed = int((rig.spec.get("scene") or {}).get("seed", 0))
+    pw, ph = proj.resolution
+    report, previous, images = CaptureReport(), None, []
+    for i, lv in enumerate(levels):
+        kind = "black" if lv == 0 else "white" if lv == 1 else "gray"
+        spec = SimpleNamespace(kind=kind, axis="x", period_px=None, step=None, shift_rad=None,
+                               bit=None)
+        # view index 100000: noise seeds apart from any session view's (virtual camera)
+        frame, _, _ = _take(rig, np.full((ph, pw), lv), spec, frame_seed(seed, 100000, i),
+                            "gamma", i, shape, bits, previous, report)
+        previous = frame
+        images.append(np.asarray(frame.image, np.float64))
+        if progress is not None:
+            progress(i + 1, len(levels), lv)
+    ramp = np.stack(images)
+    top = float((1 << bits) - 1)
+    span = ramp[-1] - ramp[0]
+    # Pixels lit at least a tenth as well as the brightest and never saturated: shadows and
+    # the surround (read noise only) would drag the median response towards noise.
+    use = (span > 0.1 * np.percentile(span, 99)) & (ramp.max(axis=0) < top)
+    if use.sum() < 100:
+        raise ValueError(f"only {int(use.sum())} pixels are lit by the projector without "
+                         "saturating: aim it at a flat matte target filling the camera's view, "
+                         "or change the exposure")
+    return fit_response(levels, ramp, mask=use), ramp, use
+
+
+def _gamma_rig(args: argparse.Namespace) -> int:
+    from fringescan.devices.base import DeviceError
+
+    try:
+        return _gamma_rig_run(args)
+    except DeviceError as exc:  # a failed frame or device: one line, named by the driver
+        raise ValueError(str(exc)) from None
+
+
+def _gamma_rig_run(args: argparse.Namespace) -> int:
+    from fringescan.devices.rig import build_rig, load_rig_file
+    from fringescan.processing.calibration_io import import_calibration, write_calibration
+
+    rig_path = Path(args.rig)
+    rig = build_rig(load_rig_file(rig_path), path=rig_path)
+    target = Path(args.output) if args.output else rig.calibration_path
+    with rig:
+        resp, _, use = measure_rig_response(
+            rig, args.levels, progress=lambda i, n, lv: print(f"level {i}/{n}: {lv:.4f}"))
+        base = None
+        if target is None or not Path(target).is_file():
+            from fringescan.app.cli import session_calibration
+
+            try:
+                base = session_calibration(rig)
+            except ValueError:
+                base = None
+    print(f"projector response from {args.levels} levels over {int(use.sum())} pixels: "
+          f"fitted gamma {resp.gamma:.4f} (power-law RMS {resp.power_law_rms:.4f})")
+    if resp.power_law_rms > 0.02:
+        print("note: the response is not a power law (RMS above 0.02); the measured curve, "
+              "not the exponent, is what the correction uses")
+    if target is None:
+        raise ValueError("the response was not saved: the rig file names no calibration; "
+                         "give --output CALIBRATION.yml")
+    if Path(target).is_file():
+        cal = import_calibration(target, units="mm").calibration
+    elif base is not None:
+        cal = base
+    else:
+        raise ValueError(f"{target} does not exist and the rig has no models to put in it: "
+                         "calibrate the rig first (`fringescan calibrate procam`)")
+    write_calibration(target, cal, resp)
+    print(f"wrote the projector response into {target} (keys projector_gamma, "
+          "projector_response_levels, projector_response)")
+    return 0
+
+
+def _gamma_virtual(args: argparse.Namespace) -> int:
+    """Measure and correct the projector gamma on the virtual rig (a demonstration)."""
     import numpy as np
 
     from fringescan.devices.virtual import RigConfig, VirtualRig
@@ -277,6 +402,30 @@ def cmd_gamma(args: argparse.Namespace) -> int:
     print(f"{'':<24}{'RMS phase error':>17}{f'{args.steps}x ripple':>14}  (rad)")
     for name, r in rows:
         print(f"{name:<24}{r['rms']:>17.5f}{r['harmonic']:>14.5f}")
+    return 0
+
+
+def cmd_import(args: argparse.Namespace) -> int:
+    """Convert a calibration from another tool to fringescan's calibration file."""
+    from fringescan.processing.calibration_io import (
+        import_calibration,
+        parse_size,
+        write_calibration,
+    )
+
+    prj = parse_size(args.projector, "--projector") if args.projector else None
+    cam = parse_size(args.camera, "--camera") if args.camera else None
+    imp = import_calibration(args.file, camera_size=cam, projector_size=prj, units=args.units,
+                             projector_first=args.projector_first)
+    c = imp.calibration
+    for note in imp.notes:
+        print(f"{Path(args.file).name}: {note}")
+    print(f"camera {c.camera.size[0]}x{c.camera.size[1]} px, f {c.camera.K[0, 0]:.1f} px; "
+          f"projector {c.projector.size[0]}x{c.projector.size[1]} px, f "
+          f"{c.projector.K[0, 0]:.1f} px; T = ({c.projector.t[0]:.2f}, {c.projector.t[1]:.2f}, "
+          f"{c.projector.t[2]:.2f}) mm")
+    write_calibration(args.output, c, imp.response)
+    print(f"wrote {args.output}")
     return 0
 
 
@@ -663,18 +812,56 @@ def add_commands(subparsers: argparse._SubParsersAction) -> None:
                    help="largest accepted relative depth difference (default 0.005 = 0.5 %%)")
     k.set_defaults(func=_guard(cmd_check))
 
-    g = sub.add_parser("gamma", help="fit and remove a projector gamma (virtual rig)",
-                       description="Project a gray ramp on a plane with the virtual rig, fit the "
-                                   "camera-seen response, and report the phase ripple (radians) "
-                                   "before and after pre-distortion or intensity correction.")
+    g = sub.add_parser("gamma", help="measure the projector response (gamma) with a rig",
+                       description="With --rig: project a uniform gray ramp through the rig's "
+                                   "projector onto a flat matte target, capture it with the "
+                                   "rig's camera (the capture loop's checks), fit the response "
+                                   "and save it in the calibration (--output, default the rig "
+                                   "file's calibration); processing then linearises the frames "
+                                   "(calibration.gamma_correct). Without --rig (or with "
+                                   "--virtual): a demonstration on the virtual rig's plane, "
+                                   "reporting the phase ripple (radians) before and after "
+                                   "pre-distortion or intensity correction.")
+    gsrc = g.add_mutually_exclusive_group()
+    gsrc.add_argument("--rig", default=None, metavar="RIG_FILE",
+                      help="measure with this rig (YAML or JSON rig file)")
+    gsrc.add_argument("--virtual", action="store_true",
+                      help="the virtual-rig demonstration (the default without --rig)")
+    g.add_argument("--output", default=None, metavar="CALIBRATION",
+                   help="calibration file to write the response into (with --rig; default: "
+                        "the rig file's calibration; a new file gets a virtual rig's true "
+                        "models)")
     g.add_argument("--gamma", type=float, default=2.2,
-                   help="the virtual projector's gamma (default 2.2)")
+                   help="the virtual projector's gamma (default 2.2; demonstration only)")
     g.add_argument("--steps", type=int, default=3, help="phase steps (default 3)")
     g.add_argument("--period", type=float, default=32.0,
                    help="fringe period in projector pixels (default 32)")
     g.add_argument("--levels", type=int, default=18, help="gray levels of the ramp (default 18)")
     g.add_argument("--seed", type=int, default=0, help="noise seed")
     g.set_defaults(func=_guard(cmd_gamma))
+
+    im = sub.add_parser(
+        "import", help="convert a calibration from another tool to fringescan's format",
+        description="Read a calibration written by fringescan, OpenCV (stereoCalibrate results "
+                    "M1 D1 M2 D2 R T), SLMaster (M1 D1 M4 D4 Rlp Tlp) or procam-calibration "
+                    "(cam_int ... translation), as OpenCV FileStorage or plain YAML/JSON, and "
+                    "write fringescan's calibration.yml. R, T must map camera to projector "
+                    "coordinates, X_p = R X_c + T (cv2.stereoCalibrate with the camera "
+                    "first); T in millimetres unless --units m.")
+    im.add_argument("file", help="the calibration file to import")
+    im.add_argument("--output", required=True, help="fringescan calibration file to write")
+    im.add_argument("--projector", default=None, metavar="WxH",
+                    help="projector resolution, when the file does not state it")
+    im.add_argument("--camera", default=None, metavar="WxH",
+                    help="camera resolution, when the file does not state it (checked if it "
+                         "does)")
+    im.add_argument("--units", choices=("mm", "m"), default=None,
+                    help="units of T (default mm; a baseline under 5 mm is refused as "
+                         "probably metres unless you say which)")
+    im.add_argument("--projector-first", action="store_true",
+                    help="the file's device 1 is the projector (R, T map projector to camera): "
+                         "swap the models and invert R, T")
+    im.set_defaults(func=_guard(cmd_import))
 
     v = sub.add_parser("virtual", help="calibrate the virtual rig from rendered boards",
                        description="Render a 9x7 chessboard (30 mm squares) at several poses "

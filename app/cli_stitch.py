@@ -30,7 +30,7 @@ def _guarded(func: Any) -> Any:
     """Turn the errors a user can act on into one line and exit status 2."""
 
     def run(args: argparse.Namespace) -> int:
-        from fringescan.processing.locking import session_lock
+        from fringescan.processing.locking import remove_stray_temporaries, session_lock
         from fringescan.processing.session import SessionError
 
         try:
@@ -38,6 +38,7 @@ def _guarded(func: Any) -> Any:
                 raise SessionError(f"no session folder at {args.session}")
             # One writer at a time: a second command on the session is refused by name.
             with session_lock(args.session, f"fringescan {args.command}"):
+                remove_stray_temporaries(args.session)  # a killed writer's (we hold the lock)
                 return int(func(args) or 0)
         except (SessionError, FileNotFoundError, ValueError, OSError, KeyError) as exc:
             return _fail(str(exc).strip("'\""))

@@ -16,6 +16,7 @@ processed or flagged (processing failed; the tooltip says why).
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import math
 import os
@@ -313,7 +314,9 @@ def process_views(session_path: str | os.PathLike, views: list[int] | None = Non
     Returns
     -------
     dict
-        ``{view: {"paths": [...], "n_points": int or None, "maps": {name: (H, W)}}}``.
+        ``{view: {"paths": [...], "n_points": int or None, "quality": {figure: value},
+        "quality_text": str, "problem": str or None, "maps": {name: (H, W)}}}``; a
+        ``problem`` says why a view's result is empty or mostly invalid.
 
     Raises
     ------
@@ -344,25 +347,34 @@ def process_views(session_path: str | os.PathLike, views: list[int] | None = Non
     sources = [n for n in graph.node_ids if graph.node_type(n) == "source.session_view"]
     if not sources:
         raise ValueError("the graph has no 'source.session_view' node to read the session")
-    from fringescan.plugins.builtin import apply_reference_plane
+    from fringescan.plugins.builtin import (
+        apply_reference_plane,
+        check_graph_outputs,
+        graph_needs_calibration,
+        process_view,
+        quality_text,
+        session_calibration,
+    )
 
+    if graph_needs_calibration(graph) and session_calibration(session) is None:
+        raise ValueError("this session has no calibration, so the graph cannot triangulate "
+                         "points: choose the phase-only graph (wrapped and unwrapped phase and "
+                         "the projector coordinate), or add the rig's calibration")
+    problems = check_graph_outputs(graph) + graph.validate()
+    if problems:
+        raise ValueError("the graph is not valid: " + "; ".join(problems))
     apply_reference_plane(graph, session.manifest)
     out: dict[int, dict] = {}
     for k, v in enumerate(views):
-        for n in sources:
-            graph.set_param(n, "path", os.fspath(session_path))
-            if not graph.params(n).get("reference"):
-                graph.set_param(n, "view", int(v))
-        problems = graph.validate()
-        if problems:
-            raise ValueError("the graph is not valid: " + "; ".join(problems))
         sub = SubProgress(progress, k / len(views), (k + 1) / len(views), prefix=f"view {v}: ")
-        results = graph.execute(progress=sub)
-        paths = [val for outs in results.values() for key, val in outs.items()
-                 if key == "path" and val]
-        npts = [outs.get("n_points") for outs in results.values() if "n_points" in outs]
-        out[v] = {"paths": paths, "n_points": npts[0] if npts else None,
-                  "maps": _maps_of(results)}
+        r = process_view(graph, session_path, v, progress=sub)
+        # the same per-view figures as `fringescan process`; an empty or mostly invalid
+        # view is flagged with its reason (the window shows it), never passed as a success
+        out[v] = {"paths": [os.fspath(p) for p in r["paths"]], "n_points": r["n_points"],
+                  "quality": {q: x for q, x in r["quality"].items()
+                              if isinstance(x, (int, float, str, type(None)))},
+                  "quality_text": quality_text(r["quality"]), "problem": r["problem"],
+                  "maps": _maps_of(r["results"])}
         if on_view is not None:
             on_view(v, out[v])
     progress.update(1.0, f"processed {len(views)} views")
@@ -393,32 +405,43 @@ def _child_main(kind: str, kwargs: dict, queue: Any, cancel: Any) -> None:
     # so they leave the cores to the window between their parallel regions.
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     progress = _QueueProgress(queue, cancel)
+    from fringescan.processing.locking import session_lock
+
+    folder = kwargs.get("session_path")
+    lock = (session_lock(folder, f"the fringescan window ({kind})") if folder
+            else contextlib.nullcontext())
     try:
-        if kind == "capture":
-            result = capture_views(progress=progress,
-                                   on_view=lambda v, s: queue.put(("view", v, s, None)),
-                                   **kwargs)
-        elif kind == "model":
-            from fringescan.processing.model import build_model
-
-            result = build_model(progress=progress, **kwargs)
-        elif kind == "export":
-            from fringescan.processing.model import export_session_mesh
-
-            progress.update(0.0, f"exporting {kwargs.get('fmt', '')}")
-            result = [os.fspath(p) for p in export_session_mesh(**kwargs)]
-        else:
-            result = process_views(progress=progress,
-                                   on_view=lambda v, r: queue.put(("view", v, "processed", r)),
-                                   **kwargs)
-            # the maps went with each view already; the summary carries only paths and counts
-            result = {v: {k: x for k, x in r.items() if k != "maps"} for v, r in result.items()}
-        queue.put(("done", result))
+        with lock:  # one writer per session: the window's work and the commands exclude each other
+            _run_job(kind, kwargs, queue, progress)
     except Cancelled:
         queue.put(("cancelled",))
     except Exception as exc:  # reported to the window, never lost in the child
         msg = str(exc) if type(exc).__name__ == "GraphError" else f"{type(exc).__name__}: {exc}"
         queue.put(("error", msg))
+
+
+def _run_job(kind: str, kwargs: dict, queue: Any, progress: Any) -> None:
+    """The job itself (under the session lock of :func:`_child_main`)."""
+    if kind == "capture":
+        result = capture_views(progress=progress,
+                               on_view=lambda v, s: queue.put(("view", v, s, None)),
+                               **kwargs)
+    elif kind == "model":
+        from fringescan.processing.model import build_model
+
+        result = build_model(progress=progress, **kwargs)
+    elif kind == "export":
+        from fringescan.processing.model import export_session_mesh
+
+        progress.update(0.0, f"exporting {kwargs.get('fmt', '')}")
+        result = [os.fspath(p) for p in export_session_mesh(**kwargs)]
+    else:
+        result = process_views(progress=progress,
+                               on_view=lambda v, r: queue.put(("view", v, "processed", r)),
+                               **kwargs)
+        # the maps went with each view already; the summary carries only paths and counts
+        result = {v: {k: x for k, x in r.items() if k != "maps"} for v, r in result.items()}
+    queue.put(("done", result))
 
 
 def _warm_up_multiprocessing() -> None:
@@ -1005,7 +1028,16 @@ class SessionPanel(QWidget):
         return True if self._worker is None else self._worker.wait(ms)
 
     def _on_view_event(self, view: int, state: str, result: Any = None) -> None:
-        self.ring.set_state(view, state)
+        problem = result.get("problem") if isinstance(result, dict) else None
+        if state == "processed" and problem:
+            # An empty or mostly invalid result is flagged with its reason, never a success.
+            self.ring.set_state(view, "flagged", f"view {view}: {problem}")
+            self._say(f"view {view} flagged: {problem}", error=True)
+        else:
+            reason = result.get("quality_text", "") if isinstance(result, dict) else ""
+            self.ring.set_state(view, state)
+            if reason and state == "processed":
+                self.ring.reasons[view] = f"view {view}: {reason}"
         if state == "processed" and result is not None:
             self.view_processed.emit(view, result)
 

@@ -55,50 +55,97 @@ def _file_hash(path: str) -> str:
 
 
 class GammaCorrectNode(Node):
-    """Linearise a view's fringe frames for a projector with a power-law response."""
+    """Linearise a view's fringe frames with the projector response of the calibration."""
 
     type_name = "calibration.gamma_correct"
-    version = 1
+    version = 2  # 2: keeps the bit depth and the count scale; response from the calibration
     category = "calibration"
-    description = ("Undo the projector gamma: every fringe frame becomes the commanded level "
-                   "behind it, (I - black) / (white - black) raised to 1/gamma, in camera "
-                   "counts of the white frame's scale.")
-    inputs = (Port("frames", "frames", "a view's frames with white and black captures"),)
+    description = ("Undo the projector gamma: every fringe frame becomes what a linear "
+                   "projector would have given, black + (white - black) f^-1((I - black) / "
+                   "(white - black)), in the same camera counts and bit depth. The response f "
+                   "is the one `fringescan calibrate gamma` saved in the session's calibration; "
+                   "without one (and no 'gamma' set) the frames pass unchanged.")
+    inputs = (
+        Port("frames", "frames", "a view's frames with white and black captures"),
+        Port("calibration", "calibration", "the session's calibration (its projector "
+                                           "response, if it carries one)", optional=True),
+    )
     outputs = (Port("frames", "frames", "the same frames, linearised"),)
     params = (
-        Param("gamma", "float", 2.2, range=(0.2, 5.0),
-              description="projector response exponent (fit it with `fringescan calibrate "
-                          "gamma`)"),
+        Param("gamma", "float", None, range=(0.2, 5.0), optional=True,
+              description="use this power law y = x**gamma instead of the calibration's "
+                          "measured response"),
     )
 
     def run(self, inputs: dict, params: dict, progress: Progress) -> dict:
         import numpy as np
 
-        from fringescan.processing.gamma import ProjectorResponse, correct_intensities
+        from fringescan.processing.gamma import ProjectorResponse, linearize_counts
 
         frames = inputs["frames"]
+        resp, origin = None, ""
+        if params["gamma"] is not None:
+            resp = ProjectorResponse.power_law(params["gamma"])
+            origin = f"power law gamma {params['gamma']:g} (node parameter)"
+        else:
+            resp, origin = _calibration_response(inputs.get("calibration"), frames)
+        out = dict(frames)
+        if resp is None:
+            out["gamma_correction"] = "none: the calibration has no projector response"
+            return {"frames": out}
         white, black = frames.get("white"), frames.get("black")
         if white is None or black is None:
             raise ValueError("gamma correction needs the view's white and black captures; "
                              "use a protocol that records them")
-        g = params["gamma"]
-        x = np.linspace(0.0, 1.0, 257)
-        resp = ProjectorResponse(x, x ** g, g, 0.0)
         white = np.asarray(white, np.float64)
         black = np.asarray(black, np.float64)
-        scale = float(np.nanmax(white - black)) if white.size else 1.0
         stacks = {}
         for i, (key, stack) in enumerate(frames["stacks"].items()):
             check_cancelled(progress)
             progress.update(i / max(1, len(frames["stacks"])), f"stack {key}")
-            lin = correct_intensities(stack, black, white, resp)
-            stacks[key] = np.nan_to_num(lin * scale)  # phase functions need finite frames
-        out = dict(frames)
-        out["stacks"] = stacks
-        out["bit_depth"] = None  # no longer raw sensor codes
+            stacks[key] = linearize_counts(stack, black, white, resp)
+        out["stacks"] = stacks  # bit depth, shifts, white/black/gray frames: unchanged
+        out["gamma_correction"] = f"{origin} (fitted gamma {resp.gamma:.4g})"
         if frames.get("content_hash"):
-            out["content_hash"] = f"{frames['content_hash']}+gamma{g:.6g}"
+            digest = _array_digest(resp.levels, resp.response)
+            out["content_hash"] = f"{frames['content_hash']}+gamma:{digest}"
         return {"frames": out}
+
+
+def _array_digest(*arrays) -> str:
+    import hashlib
+
+    import numpy as np
+
+    h = hashlib.sha256()
+    for a in arrays:
+        h.update(np.ascontiguousarray(a, dtype=np.float64).tobytes())
+    return h.hexdigest()[:16]
+
+
+def _calibration_response(calibration: dict | None, frames: dict):
+    """The projector response of the calibration port, else of the frames' session file."""
+    if calibration is not None and calibration.get("projector_response") is not None:
+        return calibration["projector_response"], "the calibration's projector response"
+    path = frames.get("session_path")
+    if not path:
+        return None, ""
+    import json
+    from pathlib import Path
+
+    from fringescan.processing.calibration_io import read_projector_response
+    from fringescan.processing.session import CALIBRATION, MANIFEST
+
+    root = Path(path)
+    try:
+        manifest = json.loads((root / MANIFEST).read_text(encoding="utf-8"))
+        name = manifest.get("calibration", CALIBRATION)
+    except (OSError, ValueError):
+        name = CALIBRATION
+    cal = root / str(name)
+    if not cal.is_file():
+        return None, ""
+    return read_projector_response(cal), f"the projector response in {cal.name}"
 
 
 class PointUncertaintyNode(Node):

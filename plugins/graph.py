@@ -103,6 +103,7 @@ __all__ = [
     "ResultCache",
     "content_hash",
     "register_port_type",
+    "validate_graph_document",
 ]
 
 FORMAT = "fringescan-graph"
@@ -405,6 +406,9 @@ class Node:
     outputs: ClassVar[tuple[Port, ...]] = ()
     params: ClassVar[tuple[Param, ...]] = ()
     cacheable: ClassVar[bool] = True
+    #: The id of this instance in the running graph (set by :meth:`Graph.execute`), so a
+    #: message can name the exact override, e.g. ``--set unwrap.extent_px=1920``.
+    node_id: str = ""
 
     def __init_subclass__(cls, **kwargs: Any) -> None:
         super().__init_subclass__(**kwargs)
@@ -685,6 +689,103 @@ def _split_ref(ref: str) -> tuple[str, str]:
     if not node_id or not port:
         raise ValueError(f"a port reference is 'node_id.port', got {ref!r}")
     return node_id, port
+
+
+def _shown(value: Any) -> str:
+    try:
+        return json.dumps(value)
+    except (TypeError, ValueError):
+        return repr(value)
+
+
+def validate_graph_document(data: Any) -> list[str]:
+    """The structural problems of a graph file, one ``PATH: problem`` line each (empty if none).
+
+    The schema: an object with ``format`` ``"fringescan-graph"``, an integer
+    ``version``, ``nodes`` a list of objects with a unique identifier ``id``, a
+    dotted ``type``, an optional integer ``version`` and an optional object
+    ``params``; ``links`` a list of objects with ``from`` and ``to`` port
+    references ``"node.port"``; ``outputs`` a list of port references. Node
+    types, ports and parameter values are checked later (:meth:`Graph.validate`,
+    :meth:`Param.validate`), against the installed node declarations.
+
+    Examples
+    --------
+    >>> validate_graph_document({"format": "fringescan-graph", "version": 1,
+    ...     "nodes": [{"id": "a", "type": "phase.phase_set", "params": []}],
+    ...     "links": [{"from": "a.phase_set"}], "outputs": ["a"]})  # doctest: +NORMALIZE_WHITESPACE
+    ['nodes[0].params: expected an object of parameter values, got []',
+     'links[0].to: required entry is missing (a port reference "node.port")',
+     'outputs[0]: expected a port reference "node.port", got "a"']
+    """
+    if not isinstance(data, Mapping):
+        return [f"expected a JSON object at the top, got {_shown(data)[:40]}"]
+    problems: list[str] = []
+    if data.get("format") != FORMAT:
+        problems.append(f"format: expected {_shown(FORMAT)}, got {_shown(data.get('format'))}")
+    version = data.get("version")
+    if not isinstance(version, int) or isinstance(version, bool) or version < 1:
+        problems.append(f"version: expected an integer >= 1, got {_shown(version)}")
+
+    def ref_ok(v: Any) -> bool:
+        try:
+            _split_ref(v)
+        except ValueError:
+            return False
+        return True
+
+    def listed(key: str) -> list:
+        v = data.get(key, [])
+        if not isinstance(v, list):
+            problems.append(f"{key}: expected a list, got {_shown(v)[:40]}")
+            return []
+        return v
+
+    ids: dict[str, int] = {}
+    for i, nd in enumerate(listed("nodes")):
+        path = f"nodes[{i}]"
+        if not isinstance(nd, Mapping):
+            problems.append(f"{path}: expected an object (a node), got {_shown(nd)[:40]}")
+            continue
+        nid = nd.get("id")
+        if "id" not in nd:
+            problems.append(f"{path}.id: required entry is missing (a node id)")
+        elif not isinstance(nid, str) or not _NODE_ID.match(nid):
+            problems.append(f"{path}.id: expected an identifier (letters, digits, _ and -), "
+                            f"got {_shown(nid)}")
+        elif nid in ids:
+            problems.append(f"{path}.id: {_shown(nid)} is also the id of nodes[{ids[nid]}]")
+        else:
+            ids[nid] = i
+        t = nd.get("type")
+        if "type" not in nd:
+            problems.append(f"{path}.type: required entry is missing (a node type)")
+        elif not isinstance(t, str) or not _TYPE_NAME.match(t):
+            problems.append(f"{path}.type: expected a dotted node type, got {_shown(t)}")
+        v = nd.get("version", 1)
+        if not isinstance(v, int) or isinstance(v, bool) or v < 1:
+            problems.append(f"{path}.version: expected an integer >= 1, got {_shown(v)}")
+        if not isinstance(nd.get("params", {}), Mapping):
+            problems.append(f"{path}.params: expected an object of parameter values, got "
+                            f"{_shown(nd.get('params'))[:40]}")
+    for i, ld in enumerate(listed("links")):
+        path = f"links[{i}]"
+        if not isinstance(ld, Mapping):
+            problems.append(f"{path}: expected an object with 'from' and 'to', got "
+                            f"{_shown(ld)[:40]}")
+            continue
+        for end in ("from", "to"):
+            if end not in ld:
+                problems.append(f'{path}.{end}: required entry is missing (a port reference '
+                                f'"node.port")')
+            elif not ref_ok(ld[end]):
+                problems.append(f'{path}.{end}: expected a port reference "node.port", got '
+                                f'{_shown(ld[end])}')
+    for i, ref in enumerate(listed("outputs")):
+        if not ref_ok(ref):
+            problems.append(f'outputs[{i}]: expected a port reference "node.port", got '
+                            f'{_shown(ref)}')
+    return problems
 
 
 class Graph:
@@ -1022,7 +1123,8 @@ class Graph:
         }
 
     @classmethod
-    def from_dict(cls, data: Mapping[str, Any], registry: Registry | None = None) -> Graph:
+    def from_dict(cls, data: Mapping[str, Any], registry: Registry | None = None,
+                  where: str | None = None) -> Graph:
         """Build a graph from :meth:`to_dict` output, migrating old node versions.
 
         Nodes of unknown types and dubious links are kept so that
@@ -1037,6 +1139,10 @@ class Graph:
         """
         if not isinstance(data, Mapping) or data.get("format") != FORMAT:
             raise ValueError(f"not a {FORMAT} document (missing \"format\": \"{FORMAT}\")")
+        problems = validate_graph_document(data)
+        if problems:
+            raise ValueError(f"{where or 'the graph'} is not a valid graph file:\n  "
+                             + "\n  ".join(problems))
         version = data.get("version")
         if not isinstance(version, int) or version < 1:
             raise ValueError(f"graph format version must be an int >= 1, got {version!r}")
@@ -1090,7 +1196,7 @@ class Graph:
                 data = json.load(f)
             except json.JSONDecodeError as exc:
                 raise ValueError(f"{os.fspath(path)}: not valid JSON ({exc})") from None
-        return cls.from_dict(data, registry=registry)
+        return cls.from_dict(data, registry=registry, where=os.path.basename(os.fspath(path)))
 
     # --- running ---------------------------------------------------------
     @staticmethod
@@ -1169,7 +1275,9 @@ class Graph:
             if out is None:
                 sub.update(0.0, "running")
                 try:
-                    out = node_cls().run(inputs, run_params[node_id], sub)
+                    node = node_cls()
+                    node.node_id = node_id
+                    out = node.run(inputs, run_params[node_id], sub)
                     if not isinstance(out, Mapping):
                         raise TypeError(f"run() returned {type(out).__name__}, not a dict")
                     out = dict(out)

@@ -26,6 +26,7 @@ __all__ = [
     "fit_response",
     "predistort_patterns",
     "correct_intensities",
+    "linearize_counts",
     "phase_ripple",
 ]
 
@@ -87,14 +88,36 @@ class ProjectorResponse:
     gamma: float
     power_law_rms: float
 
+    @classmethod
+    def power_law(cls, gamma: float) -> ProjectorResponse:
+        """A pure power law ``y = x ** gamma`` (e.g. a gamma stated by the projector's maker).
+
+        Examples
+        --------
+        >>> ProjectorResponse.power_law(2.0).inverse(np.array([0.25])).round(6).tolist()
+        [0.5]
+        """
+        g = float(gamma)
+        if not np.isfinite(g) or g <= 0:
+            raise ValueError(f"gamma must be finite and > 0, got {gamma!r}")
+        x = np.linspace(0.0, 1.0, 257)
+        return cls(x, x ** g, g, 0.0)
+
     def _interp(self, x: np.ndarray, inverse: bool) -> np.ndarray:
         from scipy.interpolate import PchipInterpolator
 
-        a, b = (self.response, self.levels) if inverse else (self.levels, self.response)
+        # Interpolate y ** (1 / gamma) against x: nearly a straight line, so PCHIP between
+        # the ramp's knots is exact for a power law and smooth near black, where the
+        # inverse of y itself has an infinite slope (its PCHIP there made a phase ripple).
+        g = self.gamma if np.isfinite(self.gamma) and self.gamma > 0 else 1.0
+        lv, rs = self.levels, self.response ** (1.0 / g)
+        a, b = (rs, lv) if inverse else (lv, rs)
         keep = np.concatenate([[True], np.diff(a) > 0])  # strictly increasing knots
         f = PchipInterpolator(a[keep], b[keep], extrapolate=False)
-        xx = np.clip(np.asarray(x, dtype=np.float64), a[0], a[-1])
-        return f(xx)
+        xx = np.clip(np.asarray(x, dtype=np.float64), 0.0, 1.0)
+        if inverse:
+            return f(np.clip(xx ** (1.0 / g), a[0], a[-1]))
+        return np.clip(f(np.clip(xx, a[0], a[-1])), 0.0, 1.0) ** g
 
     def forward(self, x: np.ndarray) -> np.ndarray:
         """Response to commanded levels ``x`` (monotone PCHIP through the measurement)."""
@@ -265,6 +288,50 @@ def correct_intensities(images: np.ndarray, black: np.ndarray, white: np.ndarray
     good = span > 0
     y = np.clip((im - bl) / np.where(good, span, 1.0), 0.0, 1.0)
     return np.where(good, response.inverse(y), np.nan)
+
+
+def linearize_counts(images: np.ndarray, black: np.ndarray, white: np.ndarray,
+                     response: ProjectorResponse) -> np.ndarray:
+    """Linearised images in the camera counts of the originals (for the phase and its checks).
+
+    Parameters
+    ----------
+    images : (n, H, W) or (H, W) array
+        Captures of patterns shown without pre-distortion (camera counts).
+    black, white : (H, W) arrays
+        Captures of level 0 and level 1.
+    response : ProjectorResponse
+
+    Returns
+    -------
+    ndarray, float64
+        ``black + (white - black) * f^-1((I - black) / (white - black))``: the
+        image a linear projector would have given, on the same scale, so that
+        modulation, saturation and dark thresholds in counts keep their
+        meaning; the images unchanged where ``white <= black`` (no light).
+
+    Raises
+    ------
+    ValueError
+        Shapes that do not match.
+
+    Notes
+    -----
+    For a linear response (gamma 1) this is the identity up to clipping at
+    black and white; codes at the white level (saturated) stay there.
+
+    Examples
+    --------
+    >>> resp = ProjectorResponse.power_law(2.0)
+    >>> linearize_counts(np.array([[[35.0]]]), np.array([[10.0]]), np.array([[110.0]]),
+    ...                  resp).round(3).tolist()
+    [[[60.0]]]
+    """
+    im = np.asarray(images, dtype=np.float64)
+    x = correct_intensities(im, black, white, response)
+    bl = np.asarray(black, dtype=np.float64)
+    span = np.asarray(white, dtype=np.float64) - bl
+    return np.where(np.isfinite(x), bl + span * np.nan_to_num(x), im)
 
 
 def phase_ripple(wrapped_phase: np.ndarray, true_phase: np.ndarray, n_steps: int, *,

@@ -20,8 +20,10 @@ what is absent.
 from __future__ import annotations
 
 import datetime as _dt
+import errno
 import hashlib
 import json
+import math
 import os
 import tempfile
 from collections.abc import Iterable
@@ -75,9 +77,17 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
         os.umask(umask)
         os.chmod(tmp, 0o666 & ~umask)
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as exc:
         if os.path.exists(tmp):
             os.unlink(tmp)
+        if isinstance(exc, OSError) and exc.errno in (errno.ENOSPC, errno.EDQUOT):
+            raise OSError(exc.errno, f"no space left on the disk while writing {path}: nothing "
+                                     "was half-written (the previous file, if any, is intact); "
+                                     f"free space where {path.parent} lives and run the "
+                                     "command again") from exc
+        if isinstance(exc, OSError) and exc.errno in (errno.EROFS, errno.EACCES, errno.EPERM):
+            raise OSError(exc.errno, f"cannot write {path} ({os.strerror(exc.errno)}): make the "
+                                     "folder writable or choose another output") from exc
         raise
 
 
@@ -139,6 +149,9 @@ class Calibration:
     turntable_axis_direction: np.ndarray | None = None
     rms: dict = field(default_factory=dict)
     source: str = ""
+    #: The projector's measured gray-level response
+    #: (:class:`~fringescan.processing.gamma.ProjectorResponse`), None if linear/unknown.
+    projector_response: object = None
 
     def to_dict(self) -> dict:
         d = {"camera": self.camera.to_dict(), "projector": self.projector.to_dict(),
@@ -181,6 +194,13 @@ def save_calibration(path: str | os.PathLike, calib: Calibration) -> None:
                      np.asarray(calib.turntable_axis_direction, dtype=np.float64).reshape(3, 1))
         for k, v in calib.rms.items():
             fs.write(f"rms_{k}", float(v))
+        resp = calib.projector_response
+        if resp is not None:  # `calibrate gamma`: the shipped graphs linearise with it
+            fs.write("projector_gamma", float(resp.gamma))
+            fs.write("projector_response_levels",
+                     np.asarray(resp.levels, np.float64).reshape(1, -1))
+            fs.write("projector_response", np.asarray(resp.response, np.float64).reshape(1, -1))
+            fs.write("projector_response_rms", float(resp.rms))
         fs.write("date", _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"))
         fs.write("software_version", _software_version())
         fs.write("source", calib.source or "unspecified")
@@ -215,12 +235,15 @@ def open_filestorage(path: str | os.PathLike):
 
 def load_calibration(path: str | os.PathLike, *, camera_size: tuple[int, int] | None = None
                      ) -> Calibration:
-    """Read a calibration written by :func:`save_calibration` (or by hand).
+    """Read a calibration: fringescan's own, or another tool's (OpenCV stereo, SLMaster, ...).
+
+    Every form :func:`fringescan.processing.calibration_io.import_calibration`
+    accepts; the projector response (from ``calibrate gamma``) comes along.
 
     Parameters
     ----------
     path : path-like
-        OpenCV FileStorage YAML/XML file.
+        OpenCV FileStorage YAML/XML file, or plain YAML/JSON.
     camera_size : (int, int), optional
         If given, the calibration's camera size must match (frames of another
         size cannot be measured with it).
@@ -228,53 +251,14 @@ def load_calibration(path: str | os.PathLike, *, camera_size: tuple[int, int] | 
     Raises
     ------
     SessionError
-        Missing file, missing keys (named), wrong shapes, or a size mismatch.
+        Missing file, missing keys (named), wrong shapes, non-finite values, a
+        matrix that is no rotation, an improbable baseline, or a size mismatch.
     """
-    path = Path(path)
-    fs = open_filestorage(path)
+    from fringescan.processing.calibration_io import import_calibration
 
-    def mat(key: str, shape: tuple[int, ...] | None, required: bool = True) -> np.ndarray | None:
-        node = fs.getNode(key)
-        if node.empty():
-            if required:
-                raise SessionError(f"{path.name}: key '{key}' is missing")
-            return None
-        m = node.mat()
-        if m is None:
-            raise SessionError(f"{path.name}: key '{key}' is not a matrix")
-        m = np.asarray(m, dtype=np.float64)
-        if shape is not None and m.size != int(np.prod(shape)):
-            raise SessionError(f"{path.name}: '{key}' has {m.size} values, expected {shape}")
-        return m.reshape(shape) if shape is not None else m
-
-    try:
-        cam_size = tuple(int(v) for v in mat("camera_size", (2,)))
-        prj_size = tuple(int(v) for v in mat("projector_size", (2,)))
-        camera = PinholeModel(K=mat("camera_matrix", (3, 3)), size=cam_size,
-                              dist=_dist5(mat("camera_distortion", None)))
-        projector = PinholeModel(K=mat("projector_matrix", (3, 3)), size=prj_size,
-                                 dist=_dist5(mat("projector_distortion", None)),
-                                 R=mat("R", (3, 3)), t=mat("T", (3,)))
-        ap = mat("turntable_axis_point", (3,), required=False)
-        ad = mat("turntable_axis_direction", (3,), required=False)
-        rms = {}
-        for key in ("camera", "projector", "stereo"):
-            n = fs.getNode(f"rms_{key}")
-            if not n.empty():
-                rms[key] = float(n.real())
-        src = fs.getNode("source")
-        source = src.string() if not src.empty() else ""
-    except ValueError as exc:
-        if isinstance(exc, SessionError):
-            raise
-        raise SessionError(f"{path.name}: {exc}") from exc
-    finally:
-        fs.release()
-    if camera_size is not None and tuple(camera_size) != camera.size:
-        raise SessionError(
-            f"{path.name} is for a {camera.size[0]}x{camera.size[1]} camera, "
-            f"but the frames are {camera_size[0]}x{camera_size[1]}")
-    return Calibration(camera, projector, ap, ad, rms, source)
+    imp = import_calibration(path, camera_size=camera_size)
+    imp.calibration.projector_response = imp.response
+    return imp.calibration
 
 
 def _dist5(d: np.ndarray | None) -> np.ndarray:
@@ -477,6 +461,8 @@ class Session:
         self.root = Path(root)
         self.manifest = manifest
         self._calibration: Calibration | None = None
+        #: What :meth:`repair_status` changed when the session was opened.
+        self.repaired: list[str] = []
 
     # ---------------------------------------------------------------- creation
     @classmethod
@@ -554,10 +540,40 @@ class Session:
         except json.JSONDecodeError as exc:
             raise SessionError(f"{mpath} is not valid JSON: {exc}") from exc
         validate_manifest(manifest, where=str(mpath))
-        return cls(root, manifest)
+        s = cls(root, manifest)
+        s.repaired = s.repair_status()
+        return s
+
+    def repair_status(self) -> list[str]:
+        """Make each view's ``status`` say what is on disk; returns what changed.
+
+        A capture killed after a view's last frame but before the manifest was
+        saved left the view "missing" for ever; a view whose frames were
+        removed by hand stayed "captured". Now a view with every frame on disk is
+        at least "captured" ("processed" if its cloud exists), one with a frame
+        missing is "missing". :meth:`save_manifest` writes the repair.
+        """
+        changed = []
+        views = list(self.views) + ([self.manifest["reference"]]
+                                    if "reference" in self.manifest else [])
+        for v in views:
+            folder = self.root / v["folder"]
+            complete = all((folder / f["file"]).is_file() for f in v["frames"])
+            old = v.get("status", "missing")
+            if not complete:
+                new = "missing"
+            elif old == "processed" or (folder / "results" / "points.ply").is_file():
+                new = "processed"
+            else:
+                new = "captured"
+            if new != old:
+                v["status"] = new
+                changed.append(f"view {v['index']}: {old} -> {new}")
+        return changed
 
     def save_manifest(self) -> None:
-        """Write the manifest atomically."""
+        """Write the manifest atomically (view states checked against the disk first)."""
+        self.repair_status()
         atomic_write_text(self.root / MANIFEST, json.dumps(self.manifest, indent=1))
 
     # ---------------------------------------------------------------- accessors
@@ -587,6 +603,10 @@ class Session:
     def calibration(self) -> Calibration:
         if self._calibration is None:
             cam = self.manifest["camera"]
+            if self.manifest.get("calibration", CALIBRATION) is None:
+                raise SessionError(f"{self.root} has no calibration (calibration: null): "
+                                   "process it with --outputs phase, or add one with "
+                                   "`fringescan calibrate import`")
             self._calibration = load_calibration(
                 self.root / self.manifest.get("calibration", CALIBRATION),
                 camera_size=(int(cam["width"]), int(cam["height"])))
@@ -747,55 +767,216 @@ def _view_entry(index, angle, folder, frames) -> dict:
             "frames": entries}
 
 
+def _shown(value: object) -> str:
+    """A value as it appears in the JSON file (strings in double quotes)."""
+    try:
+        return json.dumps(value)
+    except (TypeError, ValueError):
+        return repr(value)
+
+
+def _is_int(v: object) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def _is_number(v: object) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+class _Checker:
+    """Collects one ``path: problem`` line per fault of a JSON document."""
+
+    def __init__(self) -> None:
+        self.problems: list[str] = []
+
+    def add(self, path: str, text: str) -> None:
+        self.problems.append(f"{path}: {text}")
+
+    def obj(self, parent: dict, key: str, path: str, *, required: bool) -> dict | None:
+        if key not in parent:
+            if required:
+                self.add(path, "required entry is missing (an object)")
+            return None
+        v = parent[key]
+        if not isinstance(v, dict):
+            self.add(path, f"expected an object, got {_shown(v)}")
+            return None
+        return v
+
+    def integer(self, parent: dict, key: str, path: str, *, required: bool,
+                lo: int | None = None, hi: int | None = None) -> int | None:
+        if key not in parent:
+            if required:
+                self.add(path, "required entry is missing (an integer)")
+            return None
+        v = parent[key]
+        if not _is_int(v):
+            self.add(path, f"expected an integer, got {_shown(v)}")
+            return None
+        if (lo is not None and v < lo) or (hi is not None and v > hi):
+            rng = f">= {lo}" if hi is None else f"in {lo}..{hi}"
+            self.add(path, f"expected an integer {rng}, got {v}")
+            return None
+        return v
+
+    def number(self, parent: dict, key: str, path: str, *, required: bool,
+               positive: bool = False, unit: str = "") -> float | None:
+        if key not in parent or (parent[key] is None and not required):
+            if required:
+                self.add(path, f"required entry is missing (a number{unit})")
+            return None
+        v = parent[key]
+        if not _is_number(v):
+            self.add(path, f"expected a number{unit}, got {_shown(v)}")
+            return None
+        if not math.isfinite(v):
+            self.add(path, f"expected a finite number{unit}, got {_shown(v)}")
+            return None
+        if positive and v <= 0:
+            self.add(path, f"expected a number > 0{unit}, got {_shown(v)}")
+            return None
+        return float(v)
+
+    def text(self, parent: dict, key: str, path: str, *, required: bool,
+             choices: tuple[str, ...] | None = None) -> str | None:
+        if key not in parent:
+            if required:
+                what = f"one of {', '.join(map(_shown, choices))}" if choices else "a string"
+                self.add(path, f"required entry is missing ({what})")
+            return None
+        v = parent[key]
+        if choices is not None and v not in choices:
+            self.add(path, f"expected one of {', '.join(map(_shown, choices))}, got {_shown(v)}")
+            return None
+        if not isinstance(v, str) or not v:
+            self.add(path, f"expected a non-empty string, got {_shown(v)}")
+            return None
+        return v
+
+
+def _check_view(c: _Checker, v: object, path: str, *, reference: bool) -> None:
+    if not isinstance(v, dict):
+        c.add(path, f"expected an object (a view), got {_shown(v)}")
+        return
+    if not reference:
+        c.integer(v, "index", f"{path}.index", required=True, lo=0)
+    c.text(v, "folder", f"{path}.folder", required=True)
+    c.number(v, "angle_deg", f"{path}.angle_deg", required=False, unit=" (degrees)")
+    frames = v.get("frames")
+    if not isinstance(frames, list) or not frames:
+        c.add(f"{path}.frames", "expected a non-empty list of frames, got "
+              + ("nothing" if frames is None else _shown(frames)))
+        return
+    for i, f in enumerate(frames):
+        fp = f"{path}.frames[{i}]"
+        if not isinstance(f, dict):
+            c.add(fp, f"expected an object (a frame), got {_shown(f)}")
+            continue
+        kind = c.text(f, "kind", f"{fp}.kind", required=True, choices=FRAME_KINDS)
+        c.text(f, "file", f"{fp}.file", required=True)
+        if kind == "fringe":
+            c.text(f, "axis", f"{fp}.axis", required=True, choices=("x", "y"))
+            c.number(f, "period_px", f"{fp}.period_px", required=True, positive=True,
+                     unit=" (projector px)")
+            c.number(f, "shift_rad", f"{fp}.shift_rad", required=True, unit=" (radians)")
+        elif kind == "gray":
+            c.integer(f, "bit", f"{fp}.bit", required=True, lo=0)
+            c.text(f, "axis", f"{fp}.axis", required=True, choices=("x", "y"))
+
+
 def validate_manifest(m: dict, where: str = "manifest") -> None:
-    """Check a manifest (written by fringescan or by hand) and name every problem.
+    """Check a manifest (written by fringescan or by hand) against the session schema.
+
+    The schema: ``format`` and ``version``; ``camera`` with positive integer
+    ``width``, ``height`` and ``bit_depth`` (1..16) and optional positive
+    ``full_well_e`` and ``read_noise_e`` (electrons; they give the expected
+    noise of the phase-fit residual); optional ``projector`` with positive
+    integer ``width``/``height``; ``calibration`` a file name or ``null`` (no
+    calibration: phase outputs only); ``views`` a non-empty list of views with
+    unique integer ``index``, unique ``folder``, finite ``angle_deg`` and
+    ``frames`` (``kind``, ``file``; fringe frames ``axis``, ``period_px`` > 0,
+    ``shift_rad``; Gray frames ``bit``); optional ``reference`` view.
+
+    Parameters
+    ----------
+    m : dict
+        The parsed manifest.
+    where : str
+        The file name that starts every line of the message.
 
     Raises
     ------
     SessionError
-        With one line per problem.
+        With one line per problem, ``WHERE: PATH: problem``, e.g.
+        ``session.json: views[1].frames[3].shift_rad: expected a number
+        (radians), got "0.5"``.
+
+    Examples
+    --------
+    >>> validate_manifest({"format": FORMAT_NAME, "version": 1,
+    ...     "camera": {"width": 64, "height": 48, "bit_depth": 8},
+    ...     "views": [{"index": 0, "folder": "v", "frames": [
+    ...         {"kind": "white", "file": "w.png"}]}]})
+    >>> two = [{"index": 0, "folder": f, "frames": [{"kind": "white", "file": "w.png"}]}
+    ...        for f in ("v", "w")]
+    >>> try:
+    ...     validate_manifest({"format": FORMAT_NAME, "version": 1, "views": two,
+    ...                        "camera": {"width": 64, "height": 48, "bit_depth": 8}},
+    ...                       where="session.json")
+    ... except SessionError as exc:
+    ...     print(exc)
+    session.json: views[1].index: 0 is also the index of views[0]; give every view its own index
     """
-    problems = []
+    c = _Checker()
+    if not isinstance(m, dict):
+        raise SessionError(f"{where}: expected a JSON object at the top, got {_shown(m)[:40]}")
     if m.get("format") != FORMAT_NAME:
-        problems.append(f"'format' must be '{FORMAT_NAME}', got {m.get('format')!r}")
-    ver = m.get("version")
-    if not isinstance(ver, int):
-        problems.append("'version' (an integer) is missing")
-    elif ver > FORMAT_VERSION:
-        problems.append(f"version {ver} is newer than this fringescan reads ({FORMAT_VERSION}); "
-                        "update fringescan")
-    cam = m.get("camera", {})
-    for k in ("width", "height", "bit_depth"):
-        if not isinstance(cam.get(k), int) or cam.get(k) <= 0:
-            problems.append(f"camera.{k} must be a positive integer")
+        c.add("format", f"'format' must be {_shown(FORMAT_NAME)}, got {_shown(m.get('format'))}")
+    ver = c.integer(m, "version", "version", required=True, lo=1)
+    if ver is not None and ver > FORMAT_VERSION:
+        c.add("version", f"version {ver} is newer than this fringescan reads "
+              f"({FORMAT_VERSION}); update fringescan")
+    cam = c.obj(m, "camera", "camera", required=True)
+    if cam is not None:
+        for k in ("width", "height"):
+            c.integer(cam, k, f"camera.{k}", required=True, lo=1)
+        c.integer(cam, "bit_depth", "camera.bit_depth", required=True, lo=1, hi=16)
+        for k in ("full_well_e", "read_noise_e"):
+            c.number(cam, k, f"camera.{k}", required=False, positive=k == "full_well_e",
+                     unit=" (electrons)")
+    prj = c.obj(m, "projector", "projector", required=False)
+    if prj is not None:
+        for k in ("width", "height"):
+            c.integer(prj, k, f"projector.{k}", required=False, lo=1)
+    cal = m.get("calibration", CALIBRATION)
+    if cal is not None and (not isinstance(cal, str) or not cal):
+        c.add("calibration", f"expected a file name or null (no calibration), got {_shown(cal)}")
     views = m.get("views")
     if not isinstance(views, list) or not views:
-        problems.append("'views' must be a non-empty list")
+        c.add("views", "expected a non-empty list of views, got "
+              + ("nothing" if views is None else _shown(views)[:40]))
         views = []
-    all_views = list(views) + ([m["reference"]] if "reference" in m else [])
-    for v in all_views:
-        vid = v.get("index", "?")
-        if "folder" not in v:
-            problems.append(f"view {vid}: 'folder' is missing")
-        frames = v.get("frames")
-        if not isinstance(frames, list) or not frames:
-            problems.append(f"view {vid}: 'frames' must be a non-empty list")
+    seen_index: dict[int, int] = {}
+    seen_folder: dict[str, int] = {}
+    for i, v in enumerate(views):
+        _check_view(c, v, f"views[{i}]", reference=False)
+        if not isinstance(v, dict):
             continue
-        for i, f in enumerate(frames):
-            kind = f.get("kind")
-            if kind not in FRAME_KINDS:
-                problems.append(f"view {vid} frame {i}: kind must be one of {FRAME_KINDS}")
-            if "file" not in f:
-                problems.append(f"view {vid} frame {i}: 'file' is missing")
-            if kind == "fringe":
-                if f.get("axis") not in ("x", "y"):
-                    problems.append(f"view {vid} frame {i}: axis must be 'x' or 'y'")
-                p = f.get("period_px")
-                if not isinstance(p, (int, float)) or p <= 0:
-                    problems.append(f"view {vid} frame {i}: period_px must be > 0")
-                if not isinstance(f.get("shift_rad"), (int, float)):
-                    problems.append(f"view {vid} frame {i}: shift_rad (radians) is missing")
-            if kind == "gray" and not isinstance(f.get("bit"), int):
-                problems.append(f"view {vid} frame {i}: gray frames need an integer 'bit'")
-    if problems:
-        raise SessionError(f"{where}:\n  - " + "\n  - ".join(problems))
+        idx = v.get("index")
+        if _is_int(idx):
+            if idx in seen_index:
+                c.add(f"views[{i}].index", f"{idx} is also the index of views[{seen_index[idx]}]; "
+                      "give every view its own index")
+            else:
+                seen_index[idx] = i
+        folder = v.get("folder")
+        if isinstance(folder, str):
+            if folder in seen_folder:
+                c.add(f"views[{i}].folder", f"{_shown(folder)} is also the folder of "
+                      f"views[{seen_folder[folder]}]; give every view its own folder")
+            else:
+                seen_folder[folder] = i
+    if "reference" in m:
+        _check_view(c, m["reference"], "reference", reference=True)
+    if c.problems:
+        raise SessionError("\n".join(f"{where}: {p}" for p in c.problems))

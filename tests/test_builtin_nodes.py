@@ -18,7 +18,7 @@ phase_mod = pytest.importorskip("fringescan.processing.phase")
 unwrap_mod = pytest.importorskip("fringescan.processing.unwrap")
 geometry_mod = pytest.importorskip("fringescan.processing.geometry")
 
-GRAPH_NAMES = ("thesis-sculpture", "fast-4step", "fft-single")
+GRAPH_NAMES = ("thesis-sculpture", "fast-4step", "fft-single", "phase-only")
 
 # --- the synthetic rig ---------------------------------------------------------------
 # camera 64 x 48 (fx 80: half field tan 0.4 x 0.3) at the origin; projector 160 x 120
@@ -108,7 +108,8 @@ def test_shipped_graphs_load_validate_and_match_the_generator(name):
 
 def test_shipped_graph_chains():
     graphs = {n: Graph.load(builtin.graphs_dir() / f"{n}.json") for n in GRAPH_NAMES}
-    chain = ["source.session_view", "phase.phase_set", "unwrap.temporal",
+    chain = ["source.session_view", "calibration.gamma_correct", "phase.phase_set",
+             "unwrap.temporal",
              "geometry.projector_coordinate", "geometry.triangulate", "geometry.clean_cloud",
              "geometry.point_uncertainty", "io.write_ply"]
     for n in ("thesis-sculpture", "fast-4step"):
@@ -197,14 +198,14 @@ def test_chain_cache_and_recapture(fake_session):
     cache = ResultCache()
     first = g.execute(cache=cache)
     again = g.execute(cache=cache)
-    # every cacheable node (6 of 8: not the source and not the writer) is a hit
-    assert cache.hits == 6
+    # every cacheable node (7 of 9: not the source and not the writer) is a hit
+    assert cache.hits == 7
     assert again["clean"]["points"]["points"] is first["clean"]["points"]["points"]
     # a re-capture into the same session path: new frames -> new results downstream
     rng = np.random.default_rng(8)
     fake_session.views[0] = {("x", p): fringe_stack(p, N_STEPS, rng) for p in PERIODS}
     third = g.execute(cache=cache)
-    assert cache.hits == 6
+    assert cache.hits == 7
     assert not np.array_equal(third["phase"]["phase_set"]["wrapped"][-1],
                               first["phase"]["phase_set"]["wrapped"][-1])
 
@@ -273,9 +274,10 @@ def test_node_errors_name_the_node(fake_session):
     g = Graph.load(builtin.graphs_dir() / "thesis-sculpture.json")
     with pytest.raises(GraphError, match=r"node 'source' \(source.session_view\).*path is empty"):
         g.execute()
-    # the default extent (1920 px) is longer than the coarsest period of this rig (256 px)
-    with pytest.raises(GraphError, match=r"node 'unwrap' \(unwrap.temporal\)") as info:
-        g.execute(overrides={"source": {"path": "fake"}})
+    # an extent (1920 px) longer than the coarsest period of this rig (256 px)
+    with pytest.raises(GraphError, match=r"node 'unwrap' \(unwrap.temporal\).*"
+                                         r"--set unwrap.extent_px=SIZE") as info:
+        g.execute(overrides={"source": {"path": "fake"}, "unwrap": {"extent_px": 1920.0}})
     assert isinstance(info.value.__cause__, ValueError)
     with pytest.raises(GraphError, match="no fringe stacks along axis 'y'"):
         g.execute(overrides={"source": {"path": "fake"}, "phase": {"axis": "y"}})
@@ -364,9 +366,9 @@ def test_real_session_folder_and_recapture(tmp_path):
     assert manifest["views"][0]["results"]["points"] == "results/points.ply"
 
     g.execute(cache=cache)
-    assert cache.hits == 6  # same files: every cacheable node hit
+    assert cache.hits == 7  # same files: every cacheable node hit
     write_real_session(tmp_path / "s", np.random.default_rng(22))  # same folder, new frames
     again = g.execute(cache=cache)
-    assert cache.hits == 6  # nothing stale reused
+    assert cache.hits == 7  # nothing stale reused
     assert not np.array_equal(again["triangulate"]["points"]["points"],
                               out["triangulate"]["points"]["points"])

@@ -196,10 +196,10 @@ def test_procam_calibration_file_roundtrip(procam, tmp_path):
     fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)  # readable by OpenCV itself
     assert fs.getNode("rms_stereo").real() == pytest.approx(cal.rms["stereo"])
     fs.release()
-    with pytest.raises(SessionError, match="1280x1024 camera, but the frames are 640x480"):
+    with pytest.raises(SessionError, match=r"1280x1024 camera .*but the frames are 640x480"):
         load_calibration(path, camera_size=(640, 480))
-    # the kamino410 XML is a FileStorage file of another layout (no camera_size)
-    with pytest.raises(SessionError, match="key 'camera_size' is missing"):
+    # the kamino410 XML is a FileStorage file of another layout, without the projector size
+    with pytest.raises(SessionError, match=r"does not say the projector size .*--projector WxH"):
         load_calibration(procam[0] / "calibration_result.xml")
 
 

@@ -126,7 +126,7 @@ def test_gamma_node_linearises_frames():
     frames = {"stacks": {("x", PERIOD): rig.render_sequence(pats).astype(np.float64)},
               "white": rig.render(ones).astype(np.float64),
               "black": rig.render(0 * ones).astype(np.float64), "content_hash": "abc"}
-    params = {p.name: p.default for p in GammaCorrectNode.params}
+    params = {**{p.name: p.default for p in GammaCorrectNode.params}, "gamma": 2.2}
     out = GammaCorrectNode().run({"frames": frames}, params, NullProgress())["frames"]
     true = 2 * np.pi * gt.projector_uv[..., 0] / PERIOD
 

@@ -205,3 +205,92 @@ def test_torn_mesh_metadata_is_refused_and_exports_commit_with_their_sidecar(tmp
     assert "mesh.json does not describe mesh.ply" in capsys.readouterr().err
     assert np.all(np.isfinite([1.0]))
     assert time.time() > 0
+
+
+def test_out_of_space_names_the_file_and_keeps_the_old_one(tmp_path, monkeypatch):
+    import errno
+
+    from fringescan.processing import session as session_mod
+
+    target = tmp_path / "mesh.json"
+    target.write_text("old")
+
+    def full(fd):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(session_mod.os, "fsync", full)
+    with pytest.raises(OSError) as exc:
+        session_mod.atomic_write_text(target, "new")
+    msg = str(exc.value)
+    assert str(target) in msg and "no space left" in msg and "run the command again" in msg
+    assert target.read_text() == "old" and sorted(p.name for p in tmp_path.iterdir()) == [
+        "mesh.json"]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("command", ["process", "stitch", "mesh", "export"])
+def test_ctrl_c_prints_one_line_and_exits_130(tmp_path, command, meshed_session):
+    """SIGINT to the running command: exit 130, one line saying what was kept, no traceback."""
+    import shutil
+
+    s = tmp_path / "s"
+    shutil.copytree(meshed_session, s)
+    args = {"process": ["process", str(s), "--quiet"], "stitch": ["stitch", str(s), "--quiet"],
+            "mesh": ["mesh", str(s), "--depth", "8"],
+            "export": ["export", str(s), "--format", "step", "--step-triangles", "20000"]}
+    before = {p: p.read_bytes() for p in s.rglob("*") if p.is_file()}
+    p = subprocess.Popen([sys.executable, "-m", "fringescan"] + args[command],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    time.sleep(2.5)  # past the imports, inside the work
+    p.send_signal(signal.SIGINT)
+    out, err = p.communicate(timeout=120)
+    if p.returncode == 0:
+        pytest.skip(f"{command} finished before the interrupt")
+    assert p.returncode == 130, err
+    lines = [ln for ln in err.splitlines() if ln.strip() and "%|" not in ln]
+    assert "Traceback" not in err
+    assert lines[-1].startswith("interrupted: ") and f"fringescan {command}" in lines[-1]
+    assert not (s / LOCK_NAME).exists()  # the lock went with the command
+    for path, data in before.items():  # every file is the old one or a complete new one
+        if path.is_file() and path.read_bytes() != data:
+            assert path.suffix in (".ply", ".json", ".step")
+    assert not [q for q in s.rglob(".*") if q.is_file()]  # no temporaries left
+
+
+@pytest.fixture(scope="module")
+def meshed_session(tmp_path_factory):
+    from fringescan.app.cli import main
+
+    s = tmp_path_factory.mktemp("meshed") / "s"
+    assert main(["scan", str(s), "--object", "bunny", "--views", "2", "--step-deg", "30",
+                 "--protocol", "demo", "--quiet"]) == 0
+    assert main(["process", str(s), "--quiet", "--keep-invalid"]) == 0
+    assert main(["stitch", str(s), "--quiet"]) == 0
+    assert main(["mesh", str(s), "--depth", "6"]) == 0
+    return s
+
+
+def test_view_status_follows_what_is_on_disk(tmp_path):
+    """A kill after a view's last frame, before the manifest said "captured": repaired."""
+    import json as _json
+
+    from fringescan.app.cli import main
+    from fringescan.app.session_panel import view_states
+    from fringescan.processing.session import Session
+
+    s = tmp_path / "s"
+    assert main(["scan", str(s), "--object", "sphere", "--views", "2", "--step-deg", "30",
+                 "--protocol", "demo", "--quiet"]) == 0
+    m = _json.loads((s / "session.json").read_text())
+    m["views"][1]["status"] = "missing"  # what the kill left in the manifest
+    (s / "session.json").write_text(_json.dumps(m))
+    opened = Session.open(s)
+    assert opened.repaired == ["view 1: missing -> captured"]
+    assert view_states(s) == {0: "captured", 1: "captured"}
+    opened.save_manifest()
+    assert _json.loads((s / "session.json").read_text())["views"][1]["status"] == "captured"
+    # a frame deleted by hand: the view is missing again, and scan --resume retakes it
+    opened.frame_path(0, 3).unlink()
+    assert Session.open(s).views[0]["status"] == "missing"
+    assert main(["scan", str(s), "--resume", "--quiet"]) == 0
+    assert Session.open(s).views[0]["status"] == "captured"

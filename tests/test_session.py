@@ -52,7 +52,7 @@ def test_calibration_yaml_round_trip_is_readable_by_opencv(tmp_path):
 def test_calibration_errors_are_clear(tmp_path):
     path = tmp_path / "calibration.yml"
     save_calibration(path, _calibration())
-    with pytest.raises(SessionError, match="1280x1024 camera, but the frames are 640x480"):
+    with pytest.raises(SessionError, match=r"1280x1024 camera .*but the frames are 640x480"):
         load_calibration(path, camera_size=(640, 480))
     with pytest.raises(SessionError, match="missing"):
         load_calibration(tmp_path / "nope.yml")
@@ -60,7 +60,7 @@ def test_calibration_errors_are_clear(tmp_path):
     fs = cv2.FileStorage(str(bad), cv2.FILE_STORAGE_WRITE)
     fs.write("camera_matrix", np.eye(3))
     fs.release()
-    with pytest.raises(SessionError, match="'camera_size' is missing"):
+    with pytest.raises(SessionError, match=r"holds one camera \(camera_matrix\) but no projector"):
         load_calibration(bad)
     junk = tmp_path / "junk.yml"
     junk.write_text("this is not a calibration")
