@@ -105,9 +105,8 @@ class DeviceRegistry:
         name = getattr(ep, "name", repr(ep))
         try:
             obj = ep.load()
-        except KeyboardInterrupt:
-            raise
-        except BaseException as exc:  # noqa: BLE001 - SystemExit from a plugin is not fatal
+        except BaseException as exc:  # noqa: BLE001 - even SystemExit/KeyboardInterrupt
+            # raised by a plugin's import is that plugin's failure, never the program's
             self._error(name, f"{type(exc).__name__} at import: {exc}")
             return 0
         items = obj if isinstance(obj, (list, tuple)) else [obj]

@@ -99,9 +99,8 @@ class Registry:
             obj = ep.load()
             if not (isinstance(obj, type) or isinstance(obj, (list, tuple))) and callable(obj):
                 obj = obj()
-        except KeyboardInterrupt:
-            raise
-        except BaseException as exc:  # noqa: BLE001 - a broken plugin (even SystemExit) is not fatal
+        except BaseException as exc:  # noqa: BLE001 - even SystemExit/KeyboardInterrupt
+            # raised by a plugin's import is that plugin's failure, never the program's
             self._error(name, f"{type(exc).__name__}: {exc}")
             return 0
         items = obj if isinstance(obj, (list, tuple)) else [obj]

@@ -32,3 +32,11 @@ def test_a_plugin_sorting_first_cannot_replace_a_built_in(tmp_path, monkeypatch)
     reg = discover()
     assert reg.get("phase.phase_set").__name__ == "PhaseSetNode"
     assert "duplicate node type 'phase.phase_set'" in dict(reg.errors)["aaa"]
+
+
+def test_a_plugin_that_raises_keyboardinterrupt_at_import_is_skipped(tmp_path, monkeypatch):
+    (tmp_path / "ctrlcplug.py").write_text("raise KeyboardInterrupt\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    reg = discover()
+    assert reg.load_entry_point(EntryPoint("ccc", "ctrlcplug:NODES", "fringescan.nodes")) == 0
+    assert "KeyboardInterrupt" in dict(reg.errors)["ccc"]

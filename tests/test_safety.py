@@ -294,3 +294,29 @@ def test_view_status_follows_what_is_on_disk(tmp_path):
     assert Session.open(s).views[0]["status"] == "missing"
     assert main(["scan", str(s), "--resume", "--quiet"]) == 0
     assert Session.open(s).views[0]["status"] == "captured"
+
+
+def test_two_scans_started_together_into_one_new_folder(tmp_path):
+    """Both started at once: exactly one captures, the other is refused by name; the session
+    holds one object's frames (they equal a capture made alone)."""
+    from fringescan.app.cli import main
+
+    cmds = [[sys.executable, "-m", "fringescan", "scan", str(tmp_path / "m"), "--object", obj,
+             "--views", "1", "--protocol", "demo", "--quiet"] for obj in ("sphere", "bunny")]
+    procs = [subprocess.Popen(c, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+             for c in cmds]
+    outs = [p.communicate(timeout=300) for p in procs]
+    codes = sorted(p.returncode for p in procs)
+    assert codes == [0, 2], outs
+    loser = outs[[p.returncode for p in procs].index(2)][1]
+    assert "being written by `fringescan scan`" in loser or "already holds a session" in loser
+    winner = ("sphere", "bunny")[[p.returncode for p in procs].index(0)]
+    from fringescan.processing.session import Session
+
+    s = Session.open(tmp_path / "m")
+    assert s.manifest["device"]["object"] == winner and not s.missing_frames()
+    assert main(["scan", str(tmp_path / "alone"), "--object", winner, "--views", "1",
+                 "--protocol", "demo", "--quiet"]) == 0
+    for i in range(len(s.views[0]["frames"])):
+        assert s.frame_path(0, i).read_bytes() == Session.open(
+            tmp_path / "alone").frame_path(0, i).read_bytes()
