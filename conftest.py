@@ -12,7 +12,9 @@ import pytest
 collect_ignore_glob = []
 if importlib.util.find_spec("PySide6") is None:
     collect_ignore_glob += ["app/gui.py", "app/graph_editor.py", "app/viewport.py",
-                            "app/image_views.py", "app/session_panel.py"]
+                            "app/image_views.py", "app/session_panel.py",
+                            "app/check_report.py", "app/rig_dialog.py",
+                            "app/calibration_dialog.py", "app/live_preview.py"]
 
 
 @pytest.fixture(scope="session")

@@ -283,6 +283,19 @@ def _cmd_process(args: argparse.Namespace) -> int:
     problems = graph.validate()
     if problems:
         return _fail(f"graph {gpath.name} is not valid:\n  " + "\n  ".join(problems))
+    if not args.no_check:
+        # Frames are checked before use (every view), the declared shifts and periods
+        # against the first view's images: an input that cannot be right stops here, named.
+        from fringescan.processing.checks import check_session
+
+        report = check_session(session, views, shift_views=views[:1])
+        for f in report.warnings:
+            print(f.line(), file=sys.stderr)
+        if not report.ok:
+            lines = "\n  ".join(f.line() for f in report.errors)
+            return _fail(f"{args.session} fails its checks, nothing was processed:\n  {lines}"
+                         f"\n(`fringescan check {args.session}` for the whole report; "
+                         "--no-check processes anyway)")
     t0 = time.time()
     bad = []
     for v in views:
@@ -462,6 +475,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--keep-invalid", action="store_true",
                    help="keep going with exit status 0 when a view's result is empty or "
                         "mostly invalid (under 5 %% of the lit area); it is still reported")
+    p.add_argument("--no-check", action="store_true",
+                   help="skip the checks of the frames, shifts, periods and calibration "
+                        "that run before processing (`fringescan check` runs them alone)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_process)
 
@@ -477,9 +493,10 @@ def build_parser() -> argparse.ArgumentParser:
     pr = sub.add_parser("protocols", help="list the built-in pattern protocols")
     pr.set_defaults(func=cmd_protocols)
 
-    from fringescan.app import cli_calibrate, cli_devices, cli_gui, cli_stitch
+    from fringescan.app import cli_calibrate, cli_check, cli_devices, cli_gui, cli_stitch
 
     cli_devices.add_commands(sub)
+    cli_check.add_commands(sub)
     cli_calibrate.add_commands(sub)
     cli_stitch.add_commands(sub)
     cli_gui.add_commands(sub)

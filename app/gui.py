@@ -154,6 +154,8 @@ class MainWindow(QMainWindow):
         redo.setShortcut(QKeySequence.Redo)
         e.addAction(undo)
         e.addAction(redo)
+        c = self.menuBar().addMenu("&Session")
+        self._action(c, "Check session...", self.check_session_dialog)
         r = self.menuBar().addMenu("&Rig")
         self._action(r, "Choose rig file...", lambda: self._choose_device("choose"))
         self._action(r, "New rig from the detected devices...",
@@ -376,6 +378,19 @@ class MainWindow(QMainWindow):
                 self.open_session(name)
             except ValueError as exc:
                 QMessageBox.warning(self, "fringescan", str(exc))
+
+    def check_session_dialog(self, path: str | None = None) -> Any:
+        """Session > Check: the report of `fringescan check` for the open session."""
+        path = path or self.session_panel.session_path
+        if not path:
+            QMessageBox.information(self, "fringescan", "Open or capture a session first.")
+            return None
+        from fringescan.app.check_report import CheckReportDialog
+
+        dlg = CheckReportDialog(path, self)
+        dlg.show()
+        dlg.run_checks()
+        return dlg
 
     def _choose_device(self, what: str) -> None:
         box = self.session_panel.device

@@ -203,7 +203,9 @@ def test_period_list_that_cannot_unwrap_is_refused(tmp_path):
                 "camera": {"width": 64, "height": 48, "bit_depth": 8},
                 "views": [{"index": 0, "folder": "view_000", "frames": frames}]}
     (root / "session.json").write_text(json.dumps(manifest))
-    out = run_cli("process", str(root), "--quiet")
+    out = run_cli("process", str(root), "--quiet")  # these synthetic frames fail the checks
+    assert out.returncode == 2 and "fails its checks" in out.stderr
+    out = run_cli("process", str(root), "--quiet", "--no-check")  # the unwrapper refuses too
     assert out.returncode == 2
     assert "cannot unwrap" in out.stderr and "Traceback" not in out.stderr
 

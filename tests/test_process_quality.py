@@ -111,13 +111,19 @@ def test_black_frames_give_an_error_not_an_empty_success(session, capsys):
     s = Session.open(session)
     for i in range(len(s.views[0]["frames"])):
         cv2.imwrite(str(s.frame_path(0, i)), np.zeros((256, 320), np.uint16))
+    # the checks before processing stop first, naming the frames
     assert main(["process", str(session), "--quiet", "--views", "0"]) == 2
+    err = capsys.readouterr().err
+    assert "fails its checks" in err and "view_000/frames/" in err and "Traceback" not in err
+    # without them, the empty result is an error of its own
+    assert main(["process", str(session), "--quiet", "--views", "0", "--no-check"]) == 2
     err = capsys.readouterr().err
     assert "view 0" in err and "--keep-invalid" in err and "Traceback" not in err
     q = Session.open(session).views[0]["results"]["quality"]
     assert q["n_points"] == 0 and "problem" in q
     # asked to keep it: exit 0, still reported
-    assert main(["process", str(session), "--quiet", "--views", "0", "--keep-invalid"]) == 0
+    assert main(["process", str(session), "--quiet", "--views", "0", "--keep-invalid",
+                 "--no-check"]) == 0
     captured = capsys.readouterr()
     assert "0 points" in captured.out and "warning: view 0" in captured.err
 
@@ -193,6 +199,9 @@ def test_period_typo_names_the_frame_and_the_periods(session, capsys):
 
     _edit_manifest(session, typo)
     assert main(["process", str(session), "--quiet", "--views", "0"]) == 2
+    err = capsys.readouterr().err
+    assert "fails its checks" in err and "0007" in err and "128" in err  # the check's words
+    assert main(["process", str(session), "--quiet", "--views", "0", "--no-check"]) == 2
     err = capsys.readouterr().err
     name = Session.open(session).views[0]["frames"][7]["file"]
     assert name in err and "127 px: 1 frames" in err and "128 px: 3 frames" in err

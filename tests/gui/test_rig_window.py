@@ -170,3 +170,25 @@ def test_rig_menu_opens_the_calibration_capture(window, qtbot, tmp_path, monkeyp
     qtbot.waitUntil(dlg.isVisible, timeout=5000)
     assert dlg.rig_file == str(tmp_path / "v.yml")
     dlg.reject()
+
+
+def test_session_menu_checks_the_open_session(window, qtbot, tmp_path):
+    """Session > Check shows `fringescan check`'s report for the session in the panel."""
+    import json as _json
+
+    from fringescan.app.cli import main
+
+    s = tmp_path / "s"
+    assert main(["scan", str(s), "--object", "sphere", "--views", "1", "--protocol", "demo",
+                 "--quiet"]) == 0
+    m = _json.loads((s / "session.json").read_text())
+    for f in m["views"][0]["frames"][6:10]:
+        f["shift_rad"] = -f["shift_rad"]  # the other sign convention
+    (s / "session.json").write_text(_json.dumps(m))
+    window.session_panel.open_session(s)
+    dlg = window.check_session_dialog()
+    with qtbot.waitSignal(dlg.done_checking, timeout=60000) as sig:
+        pass
+    report = sig.args[0]
+    assert [f.code for f in report.errors] == ["shift-sign"]
+    dlg.close()
