@@ -181,6 +181,35 @@ def test_readme_worked_example_processes(tmp_path):
     assert np.median(d) < 0.1
 
 
+@pytest.mark.slow
+def test_readme_worked_example_without_a_calibration_gives_phase_maps(tmp_path):
+    """Issue 10: a user with only images (the README's hand-written session, no calibration)
+    gets the unwrapped phase and the projector-coordinate map from the command line."""
+    import json as _json
+
+    from fringescan.devices.virtual import VirtualRig
+    from fringescan.processing.session import read_image
+
+    root = _readme_capture(tmp_path)
+    (root / "calibration.yml").unlink()
+    m = _json.loads((root / "session.json").read_text())
+    m["calibration"] = None
+    m["projector"] = {"width": 1920, "height": 1080}  # the extent comes from the session
+    (root / "session.json").write_text(_json.dumps(m))
+    refused = run_cli("process", str(root), "--quiet")
+    assert refused.returncode == 2 and "--outputs phase" in refused.stderr
+    done = run_cli("process", str(root), "--quiet", "--outputs", "phase")
+    assert done.returncode == 0, done.stderr
+    res = root / "view_000" / "results"
+    u = read_image(res / "projector_u.tiff")
+    assert u.dtype == np.float32 and (res / "unwrapped_phase_x_P32.tiff").is_file()
+    assert (res / "wrapped_phase_x_P2048.tiff").is_file()
+    truth = VirtualRig(mesh="plane").ground_truth().projector_uv[..., 0]
+    ok = np.isfinite(u) & np.isfinite(truth)
+    # 8-bit frames at 32 px: phase noise ~0.004 rad (above) is ~0.02 projector px
+    assert ok.mean() > 0.3 and np.median(np.abs(u[ok] - truth[ok])) < 0.1
+
+
 def test_period_list_that_cannot_unwrap_is_refused(tmp_path):
     root = tmp_path / "bad"
     (root / "view_000" / "frames").mkdir(parents=True)
