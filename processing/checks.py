@@ -1132,17 +1132,22 @@ def _check_period_ratios(usable, phis, valids, view, out, measured, axis) -> lis
     cand, changed = best
     if not changed:
         return D
+    # An error beyond 15 %: typos are far off (218 for 128, 46 for 64), while a strongly
+    # curved surface can bias the measured ratio by a few per cent (the 254 mm cylinder at
+    # 32 px read 30 px): below that it is a warning, and the declared periods stand.
+    severe = [lv for lv in changed if abs(cand[lv] / D[lv] - 1) > 0.15]
     for lv in changed:
         idx = usable[lv][1]
         true = _nice_period(cand[lv], D[lv])
         others = ", ".join(f"{D[k]:g}" for k in range(len(D)) if k not in changed)
         out.append(Finding(
-            "error", "period-ratio", f"frames {_frames_list(idx)}",
+            "error" if severe else "warning", "period-ratio", f"frames {_frames_list(idx)}",
             f"period_px {D[lv]:g} does not fit the images: against period(s) {others} px "
             f"their phase gives {cand[lv]:.0f} px",
             f"set period_px of frames {_frames_list(idx)} to {true:g}", view))
-        P[lv] = true
-    return None
+        if severe:
+            P[lv] = true
+    return None if severe else D
 
 
 def _circmean(x: np.ndarray) -> tuple[float, float]:
@@ -1571,6 +1576,8 @@ def check_session(session: Any, views: Sequence[int] | None = None, *,
             continue  # the phase checks would only repeat the frames' problem
         if shift_views is not None and v not in shift_views:
             continue
+        if session.manifest.get("protocol", {}).get("method") == "fft":
+            continue  # single-frame Fourier phase: no phase steps to check
         kinds = [s.get("kind") for s in specs]
         white = images[kinds.index("white")] if "white" in kinds else None
         black = images[kinds.index("black")] if "black" in kinds else None

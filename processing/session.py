@@ -81,7 +81,8 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
         if os.path.exists(tmp):
             os.unlink(tmp)
         if isinstance(exc, OSError) and exc.errno in (errno.ENOSPC, errno.EDQUOT):
-            raise OSError(exc.errno, f"no space left on the disk while writing {path}: nothing "
+            raise OSError(exc.errno, f"no space left on the disk ({os.strerror(exc.errno)}) "
+                                     f"while writing {path}: nothing "
                                      "was half-written (the previous file, if any, is intact); "
                                      f"free space where {path.parent} lives and run the "
                                      "command again") from exc

@@ -108,9 +108,22 @@ class Transaction:
 
     def __exit__(self, exc_type, exc, tb) -> None:
         if exc_type is None:
-            self.commit()
+            try:
+                self.commit()
+            except OSError as err:
+                self.abort()
+                raise self._named(err) from err
         else:
             self.abort()
+            if isinstance(exc, OSError):
+                raise self._named(exc) from exc
+
+    def _named(self, err: OSError) -> OSError:
+        """The error with the final file names instead of the staged ones."""
+        text = str(err)
+        for tmp, final in self.parts:
+            text = text.replace(str(tmp), str(final))
+        return OSError(err.errno, text.split("] ", 1)[-1] if text.startswith("[Errno") else text)
 
 
 def recover(folder: str | os.PathLike) -> list[Path]:
