@@ -167,6 +167,34 @@ def mesh_tolerance(raw: bytes) -> float:
     return MESH_TOL_ULPS * float(np.spacing(np.float32(np.abs(v).max()))) if len(v) else 0.0
 
 
+def mesh_matches(a: bytes, b: bytes) -> tuple[bool, float, float]:
+    """Whether mesh ``a`` is mesh ``b`` up to Poisson's run-to-run noise; ``(ok, max mm,
+    share of vertices moved beyond the ulps tolerance)``.
+
+    Poisson on this machine is not bit-deterministic: vertices move by 1-2 float32 ulps
+    between runs, and where the implicit function is nearly flat along an octree edge an
+    iso-vertex can slide along that edge (0.358 mm, one vertex, seen twice in campaigns
+    whose poses differed by 7e-11 from summation order). So: every vertex within
+    :func:`mesh_tolerance`, or at most 0.1 % of them moved and none by more than half an
+    octree cell (depth 6: 1.1 x extent / 64); any real change of the input moves many.
+    """
+    va, fa = mesh_arrays(a)
+    vb, fb = mesh_arrays(b)
+    tol = mesh_tolerance(b)
+    if va.shape == vb.shape and np.array_equal(fa, fb):
+        d = np.linalg.norm(va - vb, axis=1)
+    else:
+        from scipy.spatial import cKDTree
+
+        d = np.concatenate([cKDTree(vb).query(va)[0], cKDTree(va).query(vb)[0]])
+    if not len(d):
+        return True, 0.0, 0.0
+    moved = float(np.mean(d > tol))
+    half_cell = 0.5 * 1.1 * float(np.ptp(vb, axis=0).max()) / 2 ** 6 if len(vb) else 0.0
+    ok = bool(d.max() <= tol or (moved <= 1e-3 and d.max() <= half_cell))
+    return ok, float(d.max()), moved
+
+
 def pose_difference(a: dict, b: dict) -> float:
     """Largest entry of the difference of two registrations' 4x4 poses (mm / unitless)."""
     pa, pb = np.asarray(a["poses"], float), np.asarray(b["poses"], float)
@@ -328,8 +356,7 @@ def _model_consistency(root: Path, data: dict[str, bytes], ref: Reference | None
             out.append(f"model/mesh.ply: incomplete PLY ({exc})")
         else:
             old, want = (before or {}).get("model/mesh.ply"), ref and ref.get("model/mesh.ply")
-            if want is not None and mesh != old and \
-                    mesh_distance(mesh, want) > mesh_tolerance(want):
+            if want is not None and mesh != old and not mesh_matches(mesh, want)[0]:
                 va, fa = mesh_arrays(mesh)
                 vr, fr = mesh_arrays(want)
                 out.append(f"model/mesh.ply: new but {mesh_distance(mesh, want):.3g} mm "
@@ -397,8 +424,9 @@ def compare_with_reference(root: Path, ref: Reference) -> dict:
         return [(v["index"], v["folder"], v.get("angle_deg"), v.get("status"),
                  v.get("results"), [f["file"] for f in v["frames"]]) for v in doc["views"]]
 
-    mesh_d = mesh_distance(got["model/mesh.ply"], ref.files["model/mesh.ply"]) \
-        if "model/mesh.ply" in got else float("inf")
+    mesh_ok, mesh_d, mesh_moved = mesh_matches(got["model/mesh.ply"],
+                                               ref.files["model/mesh.ply"]) \
+        if "model/mesh.ply" in got else (False, float("inf"), 1.0)
     reg_d = pose_difference(json.loads(got["model/registration.json"]),
                             json.loads(ref.files["model/registration.json"])) \
         if "model/registration.json" in got else float("inf")
@@ -413,6 +441,8 @@ def compare_with_reference(root: Path, ref: Reference) -> dict:
         "manifest_status_ref": [v.get("status") for v in mref["views"]],
         "pose_difference": reg_d,
         "mesh_distance_mm": mesh_d,
+        "mesh_matches": mesh_ok,
+        "mesh_moved_share": mesh_moved,
         "mesh_tolerance_mm": mesh_tolerance(ref.files["model/mesh.ply"]),
         "mesh_bit_identical": got.get("model/mesh.ply") == ref.files.get("model/mesh.ply"),
         "exports_present": all(e in got for e in exports),
@@ -581,8 +611,7 @@ def run_campaign(work: str | os.PathLike, *, chains: int = 2, kills_per_step: in
             findings.append(f"chain {c}: session.json views differ from the uninterrupted "
                             f"one (status {final['manifest_status']}, reference "
                             f"{final['manifest_status_ref']})")
-        if final["pose_difference"] > POSE_TOL \
-                or final["mesh_distance_mm"] > final["mesh_tolerance_mm"]:
+        if final["pose_difference"] > POSE_TOL or not final["mesh_matches"]:
             findings.append(f"chain {c}: model differs (poses {final['pose_difference']:.3g}, "
                             f"mesh {final['mesh_distance_mm']:.3g} mm)")
         for problem in final["model_problems"]:

@@ -65,7 +65,7 @@ def test_randomised_kill_campaign_loses_and_tears_nothing(tmp_path):
         assert f["clouds_identical"] == f["clouds"] == 2, report
         assert f["manifest_equal"], report
         assert f["pose_difference"] <= kc.POSE_TOL, report
-        assert f["mesh_distance_mm"] <= f["mesh_tolerance_mm"], report
+        assert f["mesh_matches"], report  # up to Poisson's run-to-run noise (mesh_matches)
         assert f["exports_present"] and f["model_problems"] == [], report
         assert f["unexpected_files"] == [], report
         assert f["hidden_left"] == [], report  # no lock, journal or temporary survives
