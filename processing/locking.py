@@ -184,8 +184,12 @@ def remove_stray_temporaries(root: str | os.PathLike) -> list[Path]:
     ``save_calibration``; a finished write never leaves one, so any found while
     the session's lock is held belong to a dead writer.
     """
+    from fringescan.processing.transaction import recover
+
     root = Path(root)
     out = []
+    for journal in list(root.rglob(".fringescan-txn.*.json")):
+        recover(journal.parent)  # finish an interrupted commit before anything is written
     for p in list(root.rglob(".*.tmp")) + list(root.glob(".calibration.*.yml")):
         with contextlib.suppress(FileNotFoundError):
             p.unlink()

@@ -86,8 +86,11 @@ class Transaction:
             with open(tmp, "rb") as f:
                 os.fsync(f.fileno())
         journal = self.folder / f"{_JOURNAL}{self.id}.json"
+        # Paths relative to the journal's folder: a session copied or moved elsewhere is
+        # recovered where it is, never by renaming files of the original.
         atomic_write_text(journal, json.dumps(
-            {"parts": [[str(t), str(f)] for t, f in self.parts]}))
+            {"parts": [[os.path.relpath(t, self.folder), os.path.relpath(f, self.folder)]
+                       for t, f in self.parts]}))
         for tmp, final in self.parts:
             os.replace(tmp, final)
         for folder in {f.parent for _, f in self.parts}:
@@ -104,6 +107,9 @@ class Transaction:
                 pass
 
     def __enter__(self) -> Transaction:
+        # An older commit interrupted here is finished first: otherwise a later reader's
+        # recover() would roll its parts forward over the files this one writes.
+        recover(self.folder)
         return self
 
     def __exit__(self, exc_type, exc, tb) -> None:
@@ -126,6 +132,14 @@ class Transaction:
         return OSError(err.errno, text.split("] ", 1)[-1] if text.startswith("[Errno") else text)
 
 
+def _inside(path: Path, folder: Path) -> bool:
+    try:
+        path.resolve().relative_to(folder.resolve())
+    except ValueError:
+        return False
+    return True
+
+
 def recover(folder: str | os.PathLike) -> list[Path]:
     """Finish every interrupted transaction in ``folder``; remove staged strays.
 
@@ -146,7 +160,9 @@ def recover(folder: str | os.PathLike) -> list[Path]:
             journal.unlink()  # cannot be a complete journal (they are written atomically)
             continue
         for tmp, final in parts:
-            tmp, final = Path(tmp), Path(final)
+            tmp, final = folder / tmp, folder / final  # relative to the journal's folder
+            if not (_inside(tmp, folder) and _inside(final, folder)):
+                continue  # an absolute path elsewhere (not written by this version): skip
             journaled.add(tmp)
             if tmp.is_file():
                 os.replace(tmp, final)

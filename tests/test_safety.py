@@ -320,3 +320,38 @@ def test_two_scans_started_together_into_one_new_folder(tmp_path):
     for i in range(len(s.views[0]["frames"])):
         assert s.frame_path(0, i).read_bytes() == Session.open(
             tmp_path / "alone").frame_path(0, i).read_bytes()
+
+
+def test_a_copied_folder_is_recovered_in_the_copy_and_old_commits_first(tmp_path):
+    """The journal's paths are relative: recovering a copy never touches the original; a new
+    transaction finishes an interrupted one first, so that one can never overwrite it later."""
+    import shutil
+
+    orig = tmp_path / "orig"
+    orig.mkdir()
+    _set(orig, "old")
+    tx = Transaction(orig)
+    tx.stage(orig / "mesh.ply").write_bytes(b"mesh mid")
+    tx.stage(orig / "mesh.json").write_text(json.dumps({"tag": "mid"}))
+    real = os.replace
+    calls = []
+
+    def first_only(a, b):  # a kill after the journal and the first part were renamed
+        if len(calls) >= 2:
+            raise KeyboardInterrupt
+        calls.append(b)
+        real(a, b)
+
+    os.replace = first_only
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            tx.commit()
+    finally:
+        os.replace = real
+    copy = tmp_path / "copy"
+    shutil.copytree(orig, copy)
+    assert recover(copy) == [copy / "mesh.json"] and _tags(copy) == ("mid", "mid")
+    assert _tags(orig) == ("mid", "old")  # the original untouched by the copy's recovery
+    _set(orig, "new")  # a new commit rolls the interrupted one forward first
+    assert _tags(orig) == ("new", "new") and recover(orig) == []
+    assert sorted(p.name for p in orig.iterdir()) == ["mesh.json", "mesh.ply"]
