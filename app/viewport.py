@@ -36,15 +36,28 @@ from PySide6.QtWidgets import (
     QWidget,
 )
 
-__all__ = ["DISPLAY_BUDGET", "STANDARD_VIEWS", "Viewport", "cloud_in_object_frame",
-           "nearest_point_text"]
+__all__ = ["DISPLAY_BUDGET", "STANDARD_VIEWS", "VIEW_KEYS", "Viewport", "cloud_in_object_frame",
+           "nearest_point_text", "scale_bar_title"]
 
 # Points drawn at most for a session's view clouds: llvmpipe (software OpenGL, no
 # multisampling) draws 200k points in about 60 ms a frame (measured on the 2-core machine).
 DISPLAY_BUDGET = 200_000
 
-# Camera placements relative to the scene centre c and size d (camera frame: y down).
-STANDARD_VIEWS = ("camera", "top", "side", "isometric")
+# Camera placements relative to the scene centre c and size d (model frame = view 0's camera
+# frame: x right, y down, z away from the camera; the turntable axis is near -y). Keys 1-7 in
+# the 3D view pick them in this order.
+STANDARD_VIEWS = ("front", "back", "left", "right", "top", "bottom", "isometric")
+VIEW_ALIASES = {"camera": "front", "side": "right"}
+_EYES = {"front": ((0.0, 0.0, -1.6), (0.0, -1.0, 0.0)), "back": ((0.0, 0.0, 1.6), (0.0, -1.0, 0.0)),
+         "left": ((-1.6, 0.0, 0.0), (0.0, -1.0, 0.0)), "right": ((1.6, 0.0, 0.0), (0.0, -1.0, 0.0)),
+         "top": ((0.0, -1.6, 0.0), (0.0, 0.0, 1.0)), "bottom": ((0.0, 1.6, 0.0), (0.0, 0.0, -1.0)),
+         "isometric": ((0.9, -0.9, -0.9), (0.0, -1.0, 0.0))}
+
+# The keys the 3D view answers to (VTK's own defaults are switched off: `3` turned the view
+# into red-blue stereo, `w`/`s` into wireframe/surface, `e`/`q` closed the render window,
+# `f` flew the camera, `j`/`t` changed the mouse mode, `p` picked). README: "3D view keys".
+VIEW_KEYS = {**{str(i + 1): f"look from the {v}" for i, v in enumerate(STANDARD_VIEWS)},
+             "r": "reset the view (fit everything)"}
 
 SCALAR_UNITS = {"z": "mm", "depth": "mm", "deviation": "mm", "uncertainty": "mm",
                 "height": "mm", "intensity": "counts", "modulation": "counts"}
@@ -80,6 +93,17 @@ def cloud_in_object_frame(points: np.ndarray, angle_deg: float, axis_point: np.n
     c = np.asarray(axis_point, dtype=np.float64).reshape(3)
     R = rotation_about_axis(np.asarray(axis_direction, dtype=np.float64), -float(angle_deg))
     return (np.asarray(points, dtype=np.float64) - c) @ R.T + c
+
+
+def scale_bar_title(key: str, unit: str = "") -> str:
+    """A scale-bar title on two lines (the name, then the unit), so a narrow bar shows it whole.
+
+    Examples
+    --------
+    >>> scale_bar_title("uncertainty", "mm")
+    'uncertainty\n(mm)'
+    """
+    return f"{key}\n({unit})" if unit else key
 
 
 def nearest_point_text(point: np.ndarray, points: np.ndarray,
@@ -151,6 +175,9 @@ class Viewport(QWidget):
         self.warmed = False  # the first frames (shader compilation) are drawn
         self._warm_tries = 0
         self._data: dict[str, Any] = {}  # name -> pyvista dataset shown
+        self._markers: list[tuple[np.ndarray, str]] = []
+        self._model_session: Path | None = None
+        self._distance: tuple[np.ndarray, np.ndarray] | None = None
         self._kinds: dict[str, str] = {}  # name -> "cloud" | "mesh"
         self.pick_text = ""
         self.color_by = QComboBox()
@@ -211,6 +238,8 @@ class Viewport(QWidget):
             self._layout.replaceWidget(self._placeholder, self.plotter.interactor)
             self._placeholder.deleteLater()
             self._placeholder = None
+            # VTK's default keys are replaced by VIEW_KEYS (module docstring of VIEW_KEYS)
+            self.plotter.interactor.installEventFilter(self)
             self.plotter.enable_point_picking(callback=self._on_pick, show_message=False,
                                               use_picker=True, left_clicking=False,
                                               show_point=False)
@@ -437,6 +466,7 @@ class Viewport(QWidget):
         npz = model_paths(session_path)["textured"].with_suffix(".npz")
         if not npz.is_file():
             return False
+        self._model_session = Path(session_path)
         # hidden now, not when the mesh arrives: a repaint meanwhile (a tab switch to this
         # view) then draws no clouds, one frame of up to DISPLAY_BUDGET points saved
         self.show_clouds.blockSignals(True)
@@ -460,9 +490,27 @@ class Viewport(QWidget):
                            np.hstack([np.full((len(tri), 1), 3), tri]).ravel())
         mesh.active_texture_coordinates = np.asarray(arrays["uvs"], dtype=np.float32)
         self.show_mesh(mesh, name=name, texture=image, render=False)
+        self.info.setText(self.model_note(len(tri)))
         # the first frame of the new mesh (texture and vertex upload) in the next turn of the
         # event loop, so that neither turn holds the window for long
         QTimer.singleShot(0, lambda: self._model_drawn(name))
+
+    def model_note(self, shown_triangles: int) -> str:
+        """Say that the view shows a lighter textured copy, and what Export writes."""
+        import json
+
+        from fringescan.processing.model import model_paths
+
+        text = f"showing the textured copy of the mesh: {shown_triangles:,} triangles"
+        if self._model_session is not None:
+            info = model_paths(self._model_session)["mesh_info"]
+            try:
+                full = int(json.loads(info.read_text(encoding="utf-8"))["triangles"])
+            except (OSError, ValueError, KeyError, TypeError):
+                return text
+            if full != shown_triangles:
+                text += f"; Export writes the full mesh, {full:,} triangles"
+        return text
 
     def _model_drawn(self, name: str) -> None:
         if self.plotter is None:
@@ -526,13 +574,12 @@ class Viewport(QWidget):
             kw: dict[str, Any] = {"point_size": float(self.point_size.value()),
                                   "render_points_as_spheres": False, "name": name,
                                   "reset_camera": False, "pickable": True, "render": False}
-            if key != "solid" and key in data.array_names:
+            if key != "solid" and key in data.array_names and data.n_points:  # (empty: no map)
                 unit = SCALAR_UNITS.get(key, "")
-                self._cloud_bar = f"{key} ({unit})" if unit else key
-                kw.update(scalars=key, cmap="gray" if key == "intensity" else "viridis",
-                          scalar_bar_args={"title": self._cloud_bar,
-                                           "vertical": True, "position_x": 0.88,
-                                           "position_y": 0.1, "fmt": "%.5g"},
+                self._cloud_bar = scale_bar_title(key, unit)
+                kw.update(scalars=key, cmap="coolwarm" if key == "deviation" else
+                          "gray" if key == "intensity" else "viridis",
+                          scalar_bar_args=_BAR_ARGS | {"title": self._cloud_bar},
                           show_scalar_bar=(name == min(n for n, k in self._kinds.items()
                                                        if k == "cloud")))
             else:
@@ -550,8 +597,9 @@ class Viewport(QWidget):
                 kw["texture"] = st["texture"]
             elif st["scalars"] is not None:
                 kw.update(scalars=st["scalars"], cmap=st["cmap"],
-                          scalar_bar_args={"title": f"{st['scalars']} ({st['unit']})",
-                                           "vertical": True})
+                          scalar_bar_args=_BAR_ARGS | {
+                              "title": scale_bar_title(st["scalars"], st["unit"])},
+                          clim=st.get("clim"))
             else:
                 kw["color"] = "#d8c8a8"
             self._add_quietly(data, kw)
@@ -592,22 +640,25 @@ class Viewport(QWidget):
         return (lo + hi) / 2, float(max(np.linalg.norm(hi - lo), 1.0))
 
     def set_standard_view(self, which: str, render: bool = True) -> None:
-        """Look from ``"camera"`` (along +z, y down), ``"top"``, ``"side"`` or ``"isometric"``."""
+        """Look from one of :data:`STANDARD_VIEWS` (``"front"`` is the camera's side, y down).
+
+        ``"camera"`` and ``"side"`` are kept as names of ``"front"`` and ``"right"``.
+        """
+        which = VIEW_ALIASES.get(which, which)
         if which not in STANDARD_VIEWS:
-            raise ValueError(f"standard view must be one of {STANDARD_VIEWS}, got {which!r}")
+            raise ValueError(f"standard view must be one of {', '.join(STANDARD_VIEWS)}; "
+                             f"got {which!r}")
         p = self.ensure_interactor()
         c, d = self._bounds()
-        eye = {"camera": (0.0, 0.0, -1.6 * d), "top": (0.0, -1.6 * d, 0.0),
-               "side": (1.6 * d, 0.0, 0.0), "isometric": (0.9 * d, -0.9 * d, -0.9 * d)}[which]
-        up = (0.0, 0.0, 1.0) if which == "top" else (0.0, -1.0, 0.0)
-        p.camera_position = [tuple(c + np.array(eye)), tuple(c), up]
+        eye, up = _EYES[which]
+        p.camera_position = [tuple(c + d * np.array(eye)), tuple(c), up]
         p.reset_camera_clipping_range()
         if render:
             p.render()
 
     def reset_view(self) -> None:
         """Show everything from the camera's side."""
-        self.set_standard_view("camera", render=False)
+        self.set_standard_view("front", render=False)
         # VTK's own reset: pyvista's reset_camera renders even with render=False
         self.plotter.renderer.ResetCamera()
         self.plotter.renderer.ResetCameraClippingRange()
@@ -645,7 +696,94 @@ class Viewport(QWidget):
         data.save(os.fspath(path))
         return path
 
+    # ----------------------------------------------------------------- keys
+    def eventFilter(self, obj: Any, event: Any) -> bool:  # noqa: N802 - Qt's name
+        """Answer :data:`VIEW_KEYS` in the 3D view and swallow VTK's other single keys."""
+        from PySide6.QtCore import QEvent, Qt
+
+        if self.plotter is None or obj is not self.plotter.interactor:
+            return False
+        if event.type() not in (QEvent.Type.KeyPress, QEvent.Type.KeyRelease):
+            return False
+        mods = event.modifiers() & ~Qt.KeyboardModifier.KeypadModifier
+        if mods not in (Qt.KeyboardModifier.NoModifier, Qt.KeyboardModifier.ShiftModifier):
+            return False  # Ctrl/Alt combinations are the window's shortcuts
+        text = event.text().lower()
+        if not text or not text.isprintable():
+            return False  # arrows, Escape, ...: VTK's camera keys are harmless
+        if event.type() == QEvent.Type.KeyPress:
+            if text in VIEW_KEYS and text.isdigit():
+                self.set_standard_view(STANDARD_VIEWS[int(text) - 1])
+            elif text == "r":
+                self.reset_view()
+        return True  # every other printable key: not to VTK (stereo, wireframe, exit, ...)
+
+    # ----------------------------------------------------------------- markers
+    def add_marker(self, point: Any, label: str = "", render: bool = True) -> int:
+        """Draw a marker (a red dot with its label) at ``point`` (mm); returns its number."""
+        self._markers.append((np.asarray(point, dtype=np.float64).reshape(3), str(label)))
+        self._draw_markers(render)
+        return len(self._markers)
+
+    @property
+    def markers(self) -> list[tuple[np.ndarray, str]]:
+        """The markers shown: (point mm, label)."""
+        return list(self._markers)
+
+    def clear_markers(self, render: bool = True) -> None:
+        """Remove every marker and distance line."""
+        self._markers.clear()
+        self._distance = None
+        self._draw_markers(render)
+
+    def show_distance(self, a: Any, b: Any, render: bool = True) -> float:
+        """Draw the segment between two points with its length; returns the length in mm."""
+        a = np.asarray(a, dtype=np.float64).reshape(3)
+        b = np.asarray(b, dtype=np.float64).reshape(3)
+        self._distance = (a, b)
+        self._draw_markers(render)
+        return float(np.linalg.norm(b - a))
+
+    def _draw_markers(self, render: bool) -> None:
+        import pyvista as pv
+
+        p = self.ensure_interactor()
+        for name in ("_markers", "_distance", "_distance_label"):
+            p.remove_actor(name, render=False)
+        if self._markers:
+            pts = np.array([m[0] for m in self._markers])
+            labels = [f"{i + 1} {m[1]}".strip() for i, m in enumerate(self._markers)]
+            p.add_point_labels(pts, labels, name="_markers", point_size=12,
+                               point_color="#d62728", render_points_as_spheres=True,
+                               font_size=12, shape_opacity=0.6, always_visible=True,
+                               pickable=False, render=False)
+        if self._distance is not None:
+            a, b = self._distance
+            p.add_mesh(pv.Line(a, b), color="#d62728", line_width=3, name="_distance",
+                       pickable=False, reset_camera=False, render=False)
+            p.add_point_labels(((a + b) / 2)[None], [f"{np.linalg.norm(b - a):.3f} mm"],
+                               name="_distance_label", font_size=14, shape_opacity=0.8,
+                               show_points=False, always_visible=True, pickable=False,
+                               render=False)
+        if render:
+            p.render()
+
     # ----------------------------------------------------------------- picking
+    def nearest_shown_point(self, point: Any) -> tuple[str, int, np.ndarray] | None:
+        """The shown cloud or mesh point nearest ``point``: (name, index, xyz mm), or None."""
+        best: tuple[float, str, int, np.ndarray] | None = None
+        q = np.asarray(point, dtype=np.float64).reshape(3)
+        actors = self.plotter.renderer.actors if self.plotter is not None else {}
+        for name, d in self._data.items():
+            if not d.n_points or (name in actors and not actors[name].GetVisibility()):
+                continue
+            pts = np.asarray(d.points, dtype=np.float64)
+            i = int(np.argmin(np.sum((pts - q) ** 2, axis=1)))
+            dist = float(np.sum((pts[i] - q) ** 2))
+            if best is None or dist < best[0]:
+                best = (dist, name, i, pts[i])
+        return None if best is None else best[1:]
+
     def pick(self, point: Any) -> str:
         """Describe the shown point nearest ``point`` (mm); what a right click does."""
         best: tuple[float, str, str] | None = None
@@ -659,16 +797,29 @@ class Viewport(QWidget):
             i, text = nearest_point_text(q, pts, scal, name)
             dist = float(np.sum((pts[i] - q) ** 2))
             if best is None or dist < best[0]:
-                best = (dist, text, name)
+                best = (dist, text, name, pts[i])
         text = best[1] if best else "nothing shown"
         self.pick_text = text
         self.info.setText(text)
+        if best is not None and self.plotter is not None:
+            # a small cross-hair dot where the reading was taken (replaced by the next pick)
+            self.plotter.add_points(best[3][None], color="#ff00ff", point_size=14,
+                                    render_points_as_spheres=True, name="_pick",
+                                    pickable=False, reset_camera=False, render=False)
+            self.plotter.render()
         self.picked.emit(q, text)
         return text
 
     def _on_pick(self, point: Any, *args: Any) -> None:
         if point is not None:
             self.pick(point)
+
+
+# Vertical scale bars at the right edge, narrow enough for the title to stay inside the window:
+# the title is centred over the bar and VTK clips what leaves the viewport ("uncertainty (m").
+_BAR_ARGS = {"vertical": True, "position_x": 0.86, "position_y": 0.12, "width": 0.08,
+             "height": 0.7, "fmt": "%.4g", "title_font_size": 14, "label_font_size": 12,
+             "n_labels": 5}
 
 
 def _view_colour(name: str) -> str:

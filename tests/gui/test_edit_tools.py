@@ -1,0 +1,187 @@
+"""Editing and measuring in a real 3D view: crop box, lasso eraser, base plane, distance, deviation.
+
+The scene is constructed, so every figure has a truth: a sphere of radius 40 mm standing on a
+plane, both sampled as clouds; a box, a polygon and two picks whose expected effect is computed
+independently of the code under test (VTK's own world-to-display transform for the lasso).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from PySide6.QtCore import QPoint, Qt
+from PySide6.QtWidgets import QHBoxLayout, QWidget
+
+R = 40.0
+C = np.array([0.0, 0.0, 1000.0])  # sphere centre, model frame (camera frame of view 0; y down)
+
+
+def _scene_points(seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    d = rng.normal(size=(6000, 3))
+    sphere = C + R * d / np.linalg.norm(d, axis=1, keepdims=True)
+    g = rng.uniform(-80, 80, size=(4000, 2))
+    # the base plane y = C_y + R (below the sphere: y is down), 0.05 mm noise
+    plane = np.column_stack([g[:, 0], np.full(4000, C[1] + R) + rng.normal(0, 0.05, 4000),
+                             C[2] + g[:, 1]])
+    return sphere, plane
+
+
+@pytest.fixture
+def scene(qtbot, tmp_path):
+    from fringescan.app.edit_tools import EditTools
+    from fringescan.app.viewport import Viewport
+
+    box = QWidget()
+    box.resize(1200, 700)
+    vp = Viewport()
+    tools = EditTools(vp)
+    row = QHBoxLayout(box)
+    row.addWidget(vp, 3)
+    row.addWidget(tools, 2)
+    qtbot.addWidget(box)
+    box.show()
+    qtbot.waitExposed(box)
+    vp.ensure_interactor()
+    sphere, plane = _scene_points()
+    vp.show_cloud("view_000", sphere, {"intensity": np.ones(len(sphere))}, render=False)
+    vp.show_cloud("view_001", plane, {"intensity": np.ones(len(plane))}, render=False)
+    vp.reset_view()
+    tools.set_session(tmp_path)
+    yield box, vp, tools, sphere, plane
+    vp.close_interactor()
+
+
+def test_crop_box_from_the_widget_keeps_what_is_inside(scene, shots, tmp_path):
+    from fringescan.processing import cloud_edit as ce
+
+    _, vp, tools, sphere, plane = scene
+    tools.crop_button.setChecked(True)
+    w = tools._box_widget
+    assert w is not None
+    # fit the box around the upper half of the sphere (y < C_y: up), as a user drags the faces
+    w.SetPlaceFactor(1.0)
+    lo, hi = C - [50, 50, 50], C + [50, 0, 50]
+    w.PlaceWidget([lo[0], hi[0], lo[1], hi[1], lo[2], hi[2]])
+    vp.plotter.render()
+    vp.screenshot(shots / "edit-crop.png")
+    tools.apply_crop()
+    allp = np.vstack([sphere, plane])
+    truth = np.all((allp >= lo - 1e-6) & (allp <= hi + 1e-6), axis=1)
+    kept, total = tools.counts()
+    assert total == len(allp) and kept == int(truth.sum())
+    assert np.asarray(vp.dataset("view_001").points).shape[0] == 0  # the plane is outside
+    assert "crop box" in tools.status.text() and "saved" in tools.status.text()
+    assert ce.load_edits(tmp_path) == tools.edits  # what `fringescan mesh` will apply
+    tools.undo()
+    assert tools.counts() == (len(allp), len(allp)) and ce.load_edits(tmp_path) == []
+
+
+def test_lasso_drawn_with_the_mouse_erases_through_the_depth(scene, qtbot):
+    _, vp, tools, sphere, plane = scene
+    tools.lasso_button.setChecked(True)
+    widget = vp.plotter.interactor
+    w, h = widget.width(), widget.height()
+    poly = [(0.45 * w, 0.35 * h), (0.6 * w, 0.35 * h), (0.6 * w, 0.55 * h), (0.45 * w, 0.55 * h)]
+    # truth first: VTK's own world-to-display transform of every shown point
+    ren = vp.plotter.renderer
+    ratio = widget.devicePixelRatioF()
+    allp = np.vstack([sphere, plane])
+    disp = []
+    for x in allp:
+        ren.SetWorldPoint(*x, 1.0)
+        ren.WorldToDisplay()
+        dx, dy, _ = ren.GetDisplayPoint()
+        disp.append((dx / ratio, h - dy / ratio))
+    disp = np.array(disp)
+    inside = ((disp[:, 0] > poly[0][0]) & (disp[:, 0] < poly[1][0])
+              & (disp[:, 1] > poly[0][1]) & (disp[:, 1] < poly[2][1]))
+    qtbot.mousePress(widget, Qt.MouseButton.LeftButton, pos=QPoint(*map(int, poly[0])))
+    for x, y in poly[1:]:
+        qtbot.mouseMove(widget, QPoint(int(x), int(y)))
+    qtbot.mouseRelease(widget, Qt.MouseButton.LeftButton, pos=QPoint(*map(int, poly[-1])))
+    assert [e["op"] for e in tools.edits] == ["erase"]
+    kept, total = tools.counts()
+    # the drawn polygon is the integer-rounded one; points within a pixel of its edge may go
+    # either way (the sphere's density: ~0.3 points per pixel of edge length)
+    edge = np.zeros(len(disp), dtype=bool)
+    for (x0, y0), (x1, _y1) in zip(poly, poly[1:] + poly[:1], strict=True):
+        if x0 == x1:
+            edge |= (np.abs(disp[:, 0] - x0) < 1.5)
+        else:
+            edge |= (np.abs(disp[:, 1] - y0) < 1.5)
+    assert inside.sum() > 300
+    assert abs((total - kept) - int(inside.sum())) <= int(edge.sum())
+    # erased through the depth: front and back of the sphere alike
+    assert total - kept > 0.9 * inside.sum()
+
+
+def test_base_plane_is_removed_and_distance_is_measured(scene, shots):
+    _, vp, tools, sphere, plane = scene
+    tools.remove_base_plane(up=[0.0, -1.0, 0.0])
+    kept, total = tools.counts()
+    # the plane (0.05 mm noise, 1 mm margin: 20 sigma) goes; the sphere touches it at one
+    # point: its points within 1 mm of the plane are a cap of height 1 mm, area 2 pi R 1
+    cap = int(np.sum(sphere[:, 1] > C[1] + R - 1.0))
+    plane_edit = tools.edits[-1]
+    assert plane_edit["op"] == "plane"
+    # 4000 points with 0.05 mm noise: normal good to ~1e-5 rad, offset to ~1e-3 mm (robust
+    # refit; the sphere's touching cap biases it by less than 0.01 mm)
+    assert np.degrees(np.arccos(-plane_edit["normal"][1])) < 0.05
+    # the plane's height where the sphere touches it (the offset alone mixes in the tilt times
+    # the 1 m distance to the origin)
+    touch = C + [0, R, 0]
+    assert abs(np.dot(plane_edit["normal"], touch) - plane_edit["offset"]) < 0.01
+    # an offset error of 0.01 mm moves the sphere's cap by 75 points/mm x 0.01: under 1 point
+    assert abs((total - kept) - (len(plane) + cap)) <= 1
+    # markers on two picked points: the top and the front of the sphere
+    tools.marker_button.setChecked(True)
+    top = C + [0, -R, 0]
+    front = C + [0, 0, -R]
+    vp.pick(top)
+    vp.pick(front)
+    assert len(vp.markers) == 2
+    d = tools.measure_distance()
+    a, b = vp.markers[0][0], vp.markers[1][0]
+    assert d == pytest.approx(float(np.linalg.norm(b - a)), abs=1e-9)
+    # the picks snap to the nearest sampled point: within the sampling spacing of the truth
+    spacing = np.sqrt(4 * np.pi * R ** 2 / len(sphere)) * 2
+    assert abs(d - R * np.sqrt(2)) < 2 * spacing
+    assert "mm" in tools.status.text()
+    vp.screenshot(shots / "edit-distance.png")
+
+
+def test_deviation_map_against_a_reference_mesh(scene, shots, tmp_path):
+    import pyvista as pv
+
+    _, vp, tools, sphere, plane = scene
+    ref = pv.Sphere(radius=R - 0.5, center=tuple(C), theta_resolution=90, phi_resolution=90)
+    path = tmp_path / "reference.ply"
+    ref.triangulate().save(str(path))
+    tools.load_reference(path)
+    vp.remove("view_001")  # the sphere's cloud only
+    text = tools.show_deviation()
+    dev = tools.last_deviation
+    f = ref.triangulate().faces.reshape(-1, 4)[:, 1:]
+    v = np.asarray(ref.points, dtype=np.float64)
+    e = float(np.linalg.norm(v[f] - v[np.roll(f, 1, axis=1)], axis=-1).max())
+    # a flat facet lies inside the sphere it samples by at most its sagitta <= e^2 / (2 R)
+    sag = e ** 2 / (2 * (R - 0.5)) + 1e-4  # + float32 rounding in pyvista and Open3D
+    assert dev.min() >= 0.5 - 1e-4 and dev.max() <= 0.5 + sag
+    assert "RMS" in text and vp.color_by.currentText() == "deviation"
+    vp.screenshot(shots / "deviation.png")
+
+
+def test_vtk_surprise_keys_are_off_and_view_keys_work(scene, qtbot):
+    _, vp, tools, *_ = scene
+    widget = vp.plotter.interactor
+    widget.setFocus()
+    qtbot.keyClick(widget, "3")  # VTK: red-blue stereo; here: look from the left
+    assert not vp.plotter.render_window.GetStereoRender()
+    pos, focal, _ = vp.plotter.camera_position
+    assert pos[0] < focal[0] and abs(pos[2] - focal[2]) < 1e-6  # looking along +x
+    qtbot.keyClick(widget, "w")  # VTK: wireframe
+    actor = vp.plotter.renderer.actors["view_000"]
+    assert actor.GetProperty().GetRepresentation() != 1  # 1 = VTK_WIREFRAME
+    qtbot.keyClick(widget, "e")  # VTK: exit the interactor
+    assert vp.plotter is not None and widget.isVisible()
