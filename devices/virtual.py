@@ -55,6 +55,7 @@ __all__ = [
     "available_meshes",
     "checker_texture",
     "rotation_about_axis",
+    "render_two_camera_session",
 ]
 
 #: Shadow-ray tolerance: a point is shadowed when the projector's first hit on
@@ -115,6 +116,13 @@ class RigConfig:
     turntable_axis_point_mm, turntable_axis_direction : (3,) floats
         The rotation axis: through (0, 0, 1100) along (0, -1, 0), i.e. vertical
         pointing up in the y-down frame.
+    second_camera : dict, optional
+        A second camera (binocular rig; None: one camera). Keys: ``center_mm``
+        (its optical centre in the world = camera-1 frame, required),
+        ``target_mm`` (the point it aims at, default the turntable axis point),
+        ``f_px`` (default ``camera_f_px``) and ``size`` (default ``camera_size``);
+        same sensor (bits, noise) as camera 1. Left out of :meth:`to_dict` when
+        None, so one-camera rigs are described exactly as before.
 
     Raises
     ------
@@ -149,6 +157,7 @@ class RigConfig:
     exposure_ms: float = 10.0
     turntable_axis_point_mm: tuple[float, float, float] = (0.0, 0.0, 1100.0)
     turntable_axis_direction: tuple[float, float, float] = (0.0, -1.0, 0.0)
+    second_camera: dict | None = None
 
     def __post_init__(self) -> None:
         for name in ("camera_size", "projector_size"):
@@ -181,11 +190,48 @@ class RigConfig:
                 raise ValueError(f"{name} must be an integer in 1..16, got {v}")
             setattr(self, name, int(v))
         self.shot_noise = bool(self.shot_noise)
+        if self.second_camera is not None:
+            self.second_camera = self._second_camera(self.second_camera)
+
+    def _second_camera(self, d: Any) -> dict:
+        if not isinstance(d, dict):
+            raise ValueError("second_camera must be a mapping with center_mm (and optionally "
+                             f"target_mm, f_px, size), got {type(d).__name__}")
+        unknown = sorted(set(d) - {"center_mm", "target_mm", "f_px", "size"})
+        if unknown:
+            raise ValueError(f"second_camera: unknown keys {unknown} (known: center_mm, "
+                             "target_mm, f_px, size)")
+        if "center_mm" not in d:
+            raise ValueError("second_camera needs center_mm, its optical centre in the camera-1 "
+                             "frame (mm), e.g. [1200, 0, 0]")
+        out = {}
+        for k, default in (("center_mm", None), ("target_mm", self.turntable_axis_point_mm)):
+            v = tuple(float(x) for x in (d[k] if k in d else default))
+            if len(v) != 3 or not np.all(np.isfinite(v)):
+                raise ValueError(f"second_camera.{k} must be 3 finite floats, got {v}")
+            out[k] = v
+        if np.linalg.norm(np.subtract(out["center_mm"], out["target_mm"])) == 0:
+            raise ValueError("second_camera: center_mm and target_mm coincide")
+        f = float(d.get("f_px", self.camera_f_px))
+        if not np.isfinite(f) or f <= 0:
+            raise ValueError(f"second_camera.f_px must be finite and > 0, got {f}")
+        out["f_px"] = f
+        size = tuple(int(x) for x in d.get("size", self.camera_size))
+        if len(size) != 2 or min(size) <= 0:
+            raise ValueError(f"second_camera.size must be a positive (width, height), got {size}")
+        out["size"] = size
+        return out
 
     def to_dict(self) -> dict:
-        """Plain-JSON form (lists for tuples)."""
-        return {k: (list(v) if isinstance(v, tuple) else v)
-                for k, v in dataclasses.asdict(self).items()}
+        """Plain-JSON form (lists for tuples); ``second_camera`` only when there is one."""
+        d = {k: (list(v) if isinstance(v, tuple) else v)
+             for k, v in dataclasses.asdict(self).items()}
+        if d["second_camera"] is None:
+            del d["second_camera"]
+        else:
+            d["second_camera"] = {k: (list(v) if isinstance(v, tuple) else v)
+                                  for k, v in d["second_camera"].items()}
+        return d
 
     @classmethod
     def from_dict(cls, d: dict) -> RigConfig:
@@ -461,13 +507,37 @@ class VirtualRig:
         R, t = look_at(self.config.projector_center_mm, self.config.projector_target_mm)
         self._projector = PinholeModel.from_fov(self.config.projector_size,
                                                 self.config.projector_f_px, R=R, t=t)
+        self._cameras = [self._camera]
+        sc = self.config.second_camera
+        if sc is not None:
+            R2, t2 = look_at(sc["center_mm"], sc["target_mm"])
+            self._cameras.append(PinholeModel.from_fov(sc["size"], sc["f_px"], R=R2, t=t2))
         self._angle_deg = 0.0
-        self._views: OrderedDict[float, _View] = OrderedDict()
+        self._views: OrderedDict[tuple[float, int], _View] = OrderedDict()
 
     # --- models and poses -------------------------------------------------
-    def camera_model(self) -> PinholeModel:
-        """The camera's true calibration (a copy)."""
-        return PinholeModel.from_dict(self._camera.to_dict())
+    @property
+    def n_cameras(self) -> int:
+        """1, or 2 with ``config.second_camera``."""
+        return len(self._cameras)
+
+    def _camera_index(self, camera: int) -> int:
+        if camera not in range(len(self._cameras)):
+            raise ValueError(f"camera must be 0{' or 1' if len(self._cameras) > 1 else ''}, got "
+                             f"{camera!r}" + ("" if len(self._cameras) > 1 else
+                                              " (this rig has no second_camera)"))
+        return int(camera)
+
+    def camera_model(self, camera: int = 0) -> PinholeModel:
+        """A camera's true calibration (a copy); camera 1's ``(R, t)`` maps camera 0 to it.
+
+        Examples
+        --------
+        >>> cfg = RigConfig(camera_size=(8, 8), second_camera={"center_mm": [1200, 0, 0]})
+        >>> VirtualRig("plane", cfg).camera_model(1).center.round(6).tolist()
+        [1200.0, 0.0, 0.0]
+        """
+        return PinholeModel.from_dict(self._cameras[self._camera_index(camera)].to_dict())
 
     def projector_model(self) -> PinholeModel:
         """The projector's true calibration (a copy); ``(R, t)`` maps camera to projector."""
@@ -549,25 +619,27 @@ class VirtualRig:
         ans = self._scene.cast_rays(o3d.core.Tensor(rays.astype(np.float32)))
         return ans["t_hit"].numpy(), ans["primitive_ids"].numpy()
 
-    def _view(self) -> _View:
-        key = self._angle_deg
+    def _view(self, camera: int = 0) -> _View:
+        key = (self._angle_deg, self._camera_index(camera))
         if key in self._views:
             self._views.move_to_end(key)
             return self._views[key]
-        view = self._compute_view(key)
+        view = self._compute_view(*key)
         self._views[key] = view
-        while len(self._views) > self._CACHE_SIZE:
+        # each camera keeps as many angles cached as a one-camera rig did
+        while len(self._views) > self._CACHE_SIZE * len(self._cameras):
             self._views.popitem(last=False)
         return view
 
-    def _compute_view(self, angle_deg: float) -> _View:
+    def _compute_view(self, angle_deg: float, camera: int = 0) -> _View:
         cfg = self.config
         pose = self.turntable_pose(angle_deg)
         Rt, c = pose[:3, :3], pose[:3, 3]
-        w, h = cfg.camera_size
-        dirs_w = self._camera.rays(self._camera.pixel_grid()).reshape(-1, 3)
+        model = self._cameras[camera]
+        w, h = model.size
+        dirs_w = model.rays(model.pixel_grid()).reshape(-1, 3)
         # World -> object frame: X_o = R^T (X_w - c); row vectors: (X_w - c) @ R.
-        o_cam = (self._camera.center - c) @ Rt
+        o_cam = (model.center - c) @ Rt
         d_o = dirs_w @ Rt
         t_hit, prim = self._cast(o_cam[None, :], d_o)
         hit = np.isfinite(t_hit)
@@ -580,7 +652,7 @@ class VirtualRig:
         t64 = np.einsum("ij,ij->i", n_o, V[:, 0] - o_cam) / np.einsum("ij,ij->i", n_o, d)
         X_o = o_cam + t64[:, None] * d
         flip = np.einsum("ij,ij->i", n_o, d) > 0
-        n_o[flip] *= -1  # face the camera
+        n_o[flip] *= -1  # face the camera that looks at it
         X_w = X_o @ Rt.T + c
         n_w = n_o @ Rt.T
 
@@ -621,9 +693,13 @@ class VirtualRig:
         ambient_e = full((F * alb * cfg.ambient).astype(np.float32), 0.0)
         return _View(truth, map_x, map_y, proj_e, ambient_e)
 
-    def ground_truth(self) -> GroundTruth:
-        """The :class:`GroundTruth` at the current angle (cached; do not modify)."""
-        return self._view().truth
+    def ground_truth(self, camera: int = 0) -> GroundTruth:
+        """The :class:`GroundTruth` of a camera at the current angle (cached; do not modify).
+
+        Camera 1's truth is on its own pixel grid, its points and normals in the
+        world (camera-0) frame; its depth is z in that frame as well.
+        """
+        return self._view(camera).truth
 
     # --- rendering --------------------------------------------------------
     def projected_light(self, pattern: np.ndarray) -> np.ndarray:
@@ -661,7 +737,8 @@ class VirtualRig:
             p32 = cv2.GaussianBlur(p32, (0, 0), cfg.defocus_px, borderType=cv2.BORDER_CONSTANT)
         return p32
 
-    def render(self, pattern: np.ndarray, *, exposure_ms: float | None = None) -> np.ndarray:
+    def render(self, pattern: np.ndarray, *, exposure_ms: float | None = None,
+               camera: int = 0) -> np.ndarray:
         """Camera image of the object lit by ``pattern`` at the current angle.
 
         Parameters
@@ -670,6 +747,8 @@ class VirtualRig:
             Projector image (``config.projector_size`` reversed).
         exposure_ms : float, optional
             Exposure (> 0); the signal scales with ``exposure_ms / config.exposure_ms``.
+        camera : int
+            0, or 1 for ``config.second_camera`` (its own ray cast, same noise model).
 
         Returns
         -------
@@ -687,7 +766,7 @@ class VirtualRig:
         scale = 1.0 if exposure_ms is None else float(exposure_ms) / cfg.exposure_ms
         if not np.isfinite(scale) or scale <= 0:
             raise ValueError(f"exposure_ms must be finite and > 0, got {exposure_ms!r}")
-        view = self._view()
+        view = self._view(camera)
         light = self.projected_light(pattern)
         sampled = cv2.remap(light, view.map_x, view.map_y, cv2.INTER_LINEAR,
                             borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
@@ -702,9 +781,10 @@ class VirtualRig:
         codes = np.clip(e, 0.0, cfg.full_well_e) * np.float32(cfg.max_code / cfg.full_well_e)
         return np.rint(codes).astype(np.uint16)
 
-    def render_sequence(self, patterns: np.ndarray, *, exposure_ms: float | None = None
-                        ) -> np.ndarray:
-        """Render a stack ``(n, H_p, W_p)`` of patterns into ``(n, H, W)`` uint16.
+    def render_sequence(self, patterns: np.ndarray, *, exposure_ms: float | None = None,
+                        camera: int = 0) -> np.ndarray:
+        """Render a stack ``(n, H_p, W_p)`` of patterns into ``(n, H, W)`` uint16 (``camera``
+        as :meth:`render`).
 
         Raises
         ------
@@ -714,7 +794,7 @@ class VirtualRig:
         p = np.asarray(patterns)
         if p.ndim != 3:
             raise ValueError(f"patterns must be (n, H_p, W_p), got shape {p.shape}")
-        return np.stack([self.render(q, exposure_ms=exposure_ms) for q in p])
+        return np.stack([self.render(q, exposure_ms=exposure_ms, camera=camera) for q in p])
 
 
 # --------------------------------------------------------------------------- devices
@@ -1026,3 +1106,50 @@ def open_virtual_rig(mesh: Any = "bunny", config: RigConfig | None = None,
     for dev in (camera, projector, turntable):
         dev.open()
     return camera, projector, turntable
+
+
+def render_two_camera_session(rig: VirtualRig, root: str | pathlib.Path, protocol, *,
+                              angles_deg=(0.0,), seed: int = 0, exist_ok: bool = False):
+    """Render a two-camera session of ``rig`` (which needs ``config.second_camera``).
+
+    The calibration written is the rig's true one (both cameras and the
+    projector); each frame's noise is seeded by :func:`frame_seed` plus the
+    camera index, so the two cameras' noise is independent and a re-render is
+    identical.
+
+    Returns
+    -------
+    fringescan.processing.session.Session
+
+    Raises
+    ------
+    ValueError
+        When the rig has one camera.
+    """
+    from fringescan.processing.calibration_io import TwoCameraCalibration
+    from fringescan.processing.stereo import create_two_camera_session, write_two_camera_frame
+
+    if rig.n_cameras < 2:
+        raise ValueError("the virtual rig has one camera: set RigConfig.second_camera "
+                         "(e.g. {'center_mm': [1200, 0, 0]}) for a two-camera session")
+    cal = TwoCameraCalibration(rig.camera_model(0), rig.camera_model(1), rig.projector_model(),
+                               source="virtual rig (true models)")
+    device = {"kind": "virtual-rig", "object": rig.mesh_name, "seed": int(seed),
+              "config": rig.config.to_dict()}
+    session = create_two_camera_session(root, protocol=protocol, calibration=cal,
+                                        angles_deg=list(angles_deg),
+                                        camera_bit_depth=rig.config.camera_bits, device=device,
+                                        exist_ok=exist_ok)
+    specs = protocol.frames()
+    n = len(specs)
+    frames = session.views[0]["frames"]
+    index = {(int(f["camera"]), k % n): k for k, f in enumerate(frames)}
+    for v in session.view_indices:
+        rig.set_turntable(float(session.views[v]["angle_deg"]))
+        for i, spec in enumerate(specs):
+            pattern = protocol.pattern(spec, rig.config.projector_size)  # once for both
+            for cam in (0, 1):
+                rig.rng = np.random.default_rng(frame_seed(seed, v, i) + [cam])
+                write_two_camera_frame(session, v, index[cam, i], rig.render(pattern, camera=cam))
+        session.mark_view_complete(v)
+    return session

@@ -46,6 +46,7 @@ __all__ = [
     "calibrate_camera",
     "calibrate_camera_from_images",
     "calibrate_stereo",
+    "calibrate_two_cameras_from_images",
     "decode_gray_code_pairs",
     "projector_corners_homography",
     "projector_corners_interpolate",
@@ -691,6 +692,72 @@ def calibrate_stereo(object_points: Sequence[np.ndarray], points1: Sequence[np.n
                            second.residuals, second.rvecs, second.tvecs, second.names,
                            second.rejected)
     return StereoCalibration(R, T, float(rms), per_view, c1, c2, names)
+
+
+def calibrate_two_cameras_from_images(images1: Sequence[np.ndarray],
+                                      images2: Sequence[np.ndarray], board: Board, *,
+                                      names: Sequence[str] | None = None, flags: int = 0,
+                                      min_views: int = MIN_VIEWS, **detect_kwargs):
+    """Calibrate a camera pair from board images taken by both at once (binocular rig).
+
+    Each camera is calibrated from every image where it finds the board
+    (:func:`calibrate_camera_from_images`), then the pair's ``(R, T)`` from the
+    views where both found it and neither was rejected (:func:`calibrate_stereo`,
+    intrinsics held).
+
+    Parameters
+    ----------
+    images1, images2 : sequences of (H, W) arrays
+        Image ``i`` of both cameras shows the board in one pose.
+    board : Board
+    names : sequence of str, optional
+        One name per pose, for messages.
+    flags : int
+        ``cv2.calibrateCamera`` flags for both cameras.
+    min_views : int
+        Fewest common views (default 3).
+    **detect_kwargs
+        Passed to :func:`detect_board`.
+
+    Returns
+    -------
+    (TwoCameraCalibration, StereoCalibration)
+        The models for :mod:`fringescan.processing.stereo` (``rms`` holds
+        ``camera``, ``camera2``, ``stereo``) and the full stereo result.
+
+    Raises
+    ------
+    ValueError
+        Different counts of images, or fewer than ``min_views`` poses seen by
+        both cameras (naming how many each found).
+    """
+    from fringescan.processing.calibration_io import TwoCameraCalibration
+
+    if len(images1) != len(images2):
+        raise ValueError(f"camera 1 has {len(images1)} board images, camera 2 {len(images2)}: "
+                         "give one image per pose and camera, in the same order")
+    names = [f"pose {i}" for i in range(len(images1))] if names is None else list(names)
+    c1, d1 = calibrate_camera_from_images(images1, board, names=[f"{n} (camera 1)" for n in names],
+                                          flags=flags, min_views=min_views, **detect_kwargs)
+    c2, d2 = calibrate_camera_from_images(images2, board, names=[f"{n} (camera 2)" for n in names],
+                                          flags=flags, min_views=min_views, **detect_kwargs)
+    used1 = {n.removesuffix(" (camera 1)") for n in c1.names}
+    used2 = {n.removesuffix(" (camera 2)") for n in c2.names}
+    common = [i for i, n in enumerate(names) if n in used1 and n in used2]
+    if len(common) < min_views:
+        raise ValueError(f"only {len(common)} poses have the board found by both cameras "
+                         f"(camera 1: {len(used1)}, camera 2: {len(used2)}); at least "
+                         f"{min_views} are needed: take more poses that both cameras see")
+    obj = board.object_points()
+    st = calibrate_stereo([obj] * len(common), [d1[i].corners for i in common],
+                          [d2[i].corners for i in common], c1, c2,
+                          names=[names[i] for i in common])
+    cam1 = PinholeModel(K=st.first.K.copy(), dist=st.first.dist.copy(), size=st.first.size)
+    cal = TwoCameraCalibration(cam1, st.second_model(), None,
+                               {"camera": float(c1.rms), "camera2": float(c2.rms),
+                                "stereo": float(st.rms)},
+                               f"board images of both cameras ({len(common)} poses)")
+    return cal, st
 
 
 def _refine_pose_two(o, a, b, K1, d1, K2, d2, R, T, rv, tv):

@@ -31,6 +31,16 @@ the caller says so (``units="m"``); a baseline under 5 mm with no units given is
 refused: a procam rig working at ~1 m with a 5 mm baseline cannot triangulate, so
 such a T is almost surely in metres.
 
+Two-camera rigs (binocular: two cameras, one projector for texture) are read by
+:func:`read_two_camera_calibration` into a :class:`TwoCameraCalibration`: either
+fringescan's two-camera keys (the one-camera keys for camera 1 and, when the
+projector is calibrated too, the projector, plus ``camera2_matrix``,
+``camera2_distortion``, ``camera2_size``, ``R2``, ``T2`` with
+``X_2 = R2 X_1 + T2``), or OpenCV's stereo results ``M1 D1 M2 D2 R T`` (device 2
+a camera), in one file or as OpenCV's sample writes them, ``intrinsics.yml`` and
+``extrinsics.yml``. A file with a projector part also reads as a
+camera-projector calibration with :func:`import_calibration`.
+
 The projector response (gamma) is kept beside the models under the keys
 ``projector_gamma``, ``projector_response_levels``, ``projector_response`` and
 ``projector_response_rms`` (:func:`write_calibration`, :func:`read_projector_response`).
@@ -54,7 +64,9 @@ from fringescan.processing.session import (
 )
 
 __all__ = ["FORMS", "ImportedCalibration", "import_calibration", "read_calibration",
-           "write_calibration", "read_projector_response", "parse_size", "MIN_BASELINE_MM"]
+           "write_calibration", "read_projector_response", "parse_size", "MIN_BASELINE_MM",
+           "TwoCameraCalibration", "read_two_camera_calibration",
+           "write_two_camera_calibration", "is_two_camera_calibration"]
 
 #: Smallest accepted |T| (mm) when no units are given: below it T is almost surely metres.
 MIN_BASELINE_MM = 5.0
@@ -293,6 +305,12 @@ def _detect(keys: _Keys) -> str:
         if keys.has(ck) and keys.has(pk) and any(keys.has(k) for k in rk) and keys.has(tk):
             return form
     found = ", ".join(sorted(keys.values)[:12]) or "none"
+    if keys.has("camera2_matrix"):
+        raise SessionError(f"{keys.name} is a two-camera calibration (camera_matrix, "
+                           "camera2_matrix) without a projector: it measures two-camera "
+                           "sessions (fringescan.processing.stereo), not camera-projector ones; "
+                           "calibrate the projector with `fringescan calibrate procam` to use "
+                           "it for both")
     if keys.has("M1") and keys.has("M2"):
         raise SessionError(f"{keys.name} has the intrinsics M1 D1 M2 D2 but no extrinsics R, T "
                            "(OpenCV's stereo sample writes them to extrinsics.yml: merge the "
@@ -518,6 +536,261 @@ def write_calibration(path: str | os.PathLike, calib: Calibration,
             fs.write("projector_response_rms", float(response.power_law_rms))
         finally:
             fs.release()
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+
+
+# --------------------------------------------------------------------------- two cameras
+@dataclass
+class TwoCameraCalibration:
+    """Two cameras (and optionally the projector) of a binocular rig, in camera 1's frame.
+
+    Attributes
+    ----------
+    camera1 : PinholeModel
+        ``R = I, t = 0`` (the world frame).
+    camera2 : PinholeModel
+        ``X_2 = R X_1 + T`` (``cv2.stereoCalibrate``'s R, T), mm.
+    projector : PinholeModel or None
+        ``X_p = R X_1 + T`` when the projector is calibrated too (then each
+        camera can also triangulate with it).
+    rms : dict
+        Reprojection RMS (px) under ``camera1``, ``camera2``, ``stereo``, ... .
+    source : str
+    """
+
+    camera1: PinholeModel
+    camera2: PinholeModel
+    projector: PinholeModel | None = None
+    rms: dict = field(default_factory=dict)
+    source: str = ""
+
+    @property
+    def baseline_mm(self) -> float:
+        """Distance between the two cameras' optical centres (mm)."""
+        return float(np.linalg.norm(self.camera2.center - self.camera1.center))
+
+    def procam(self, camera: int = 0) -> Calibration | None:
+        """Camera ``camera`` (0 or 1) with the projector, in that camera's frame; None without one.
+
+        Camera 1's projector pose is re-expressed from camera 2's frame:
+        ``X_p = R_p R_2^T (X_2 - T_2) + T_p``.
+        """
+        if self.projector is None:
+            return None
+        if camera == 0:
+            return Calibration(self.camera1, self.projector, source=self.source)
+        R2, T2 = self.camera2.R, self.camera2.t
+        R = self.projector.R @ R2.T
+        t = self.projector.t - R @ T2
+        cam = PinholeModel(K=self.camera2.K.copy(), dist=self.camera2.dist.copy(),
+                           size=self.camera2.size)
+        prj = PinholeModel(K=self.projector.K.copy(), dist=self.projector.dist.copy(),
+                           size=self.projector.size, R=R, t=t)
+        return Calibration(cam, prj, source=self.source)
+
+
+def _two_camera_sizes(keys: _Keys, given1, given2, notes) -> tuple:
+    s1 = _size(keys, ("camera_size", "image_size", "imageSize", "S", "cam_size"),
+               "image_width", "image_height", given1, "camera", "--camera", notes)
+    if any(keys.has(k) for k in ("camera2_size", "image_size2", "imageSize2", "S2")):
+        s2 = _size(keys, ("camera2_size", "image_size2", "imageSize2", "S2"), "image2_width",
+                   "image2_height", given2, "camera 2", "--camera2", notes)
+    elif given2 is not None:
+        s2 = tuple(int(v) for v in given2)
+        notes.append(f"camera 2 size {s2[0]}x{s2[1]} given by the caller")
+    else:
+        s2 = s1  # OpenCV's stereo sample stores one image size for both cameras
+        notes.append("camera 2 size taken as camera 1's (the file stores one image size)")
+    return s1, s2
+
+
+def is_two_camera_calibration(path: str | os.PathLike) -> bool:
+    """True when a calibration file describes two cameras (``camera2_matrix``).
+
+    An OpenCV stereo file (``M1 ... M2``) is ambiguous (device 2 a camera or the
+    projector) and counts as one only when read with :func:`read_two_camera_calibration`.
+    """
+    p = Path(path)
+    return p.is_file() and _Keys(p).has("camera2_matrix")
+
+
+def read_two_camera_calibration(path: str | os.PathLike, *, extrinsics: str | os.PathLike |
+                                None = None, camera_size: tuple[int, int] | None = None,
+                                camera2_size: tuple[int, int] | None = None,
+                                units: str | None = None) -> TwoCameraCalibration:
+    """Read a two-camera calibration: fringescan's two-camera keys or OpenCV's stereo results.
+
+    Parameters
+    ----------
+    path : path-like
+        FileStorage YAML/XML or plain YAML/JSON with either ``camera_matrix
+        camera_distortion camera_size camera2_matrix camera2_distortion
+        camera2_size R2 T2`` (plus optional ``projector_*``, ``R``, ``T``), or
+        ``M1 D1 M2 D2 R T`` (OpenCV's ``stereo_calib`` sample; image size under
+        ``image_size``/``imageSize``/``S`` where present).
+    extrinsics : path-like, optional
+        OpenCV's sample writes ``M1 D1 M2 D2`` to ``intrinsics.yml`` and ``R T``
+        (with ``R1 R2 P1 P2 Q``) to ``extrinsics.yml``: give the second here.
+    camera_size, camera2_size : (int, int), optional
+        ``(width, height)``; must agree with the file where it states them, fill
+        them in where it does not. Camera 2 defaults to camera 1's size when the
+        file holds one image size.
+    units : {"mm", "m"}, optional
+        As :func:`import_calibration`: a baseline under :data:`MIN_BASELINE_MM`
+        with no units is refused as probably metres.
+
+    Returns
+    -------
+    TwoCameraCalibration
+
+    Raises
+    ------
+    SessionError
+        Missing files or keys (named), a camera-projector file, bad matrices, a
+        zero or improbable baseline, a size that disagrees or is not stated.
+
+    Examples
+    --------
+    >>> import tempfile, pathlib
+    >>> p = pathlib.Path(tempfile.mkdtemp()) / "stereo.yml"
+    >>> _ = p.write_text("M1: [800, 0, 320, 0, 800, 240, 0, 0, 1]\\n"
+    ...                  "M2: [800, 0, 320, 0, 800, 240, 0, 0, 1]\\n"
+    ...                  "R: [1, 0, 0, 0, 1, 0, 0, 0, 1]\\nT: [-120, 0, 0]\\n"
+    ...                  "image_size: [640, 480]\\n")
+    >>> cal = read_two_camera_calibration(p)
+    >>> cal.camera2.size, round(cal.baseline_mm, 3), cal.projector is None
+    ((640, 480), 120.0, True)
+    """
+    p = Path(path)
+    if not p.is_file():
+        raise SessionError(f"calibration file is missing: {p}")
+    if units not in (None, "mm", "m"):
+        raise ValueError(f"units must be 'mm' or 'm', got {units!r}")
+    keys = _Keys(p)
+    if extrinsics is not None:
+        e = Path(extrinsics)
+        if not e.is_file():
+            raise SessionError(f"extrinsics file is missing: {e}")
+        for k, v in _Keys(e).values.items():
+            keys.values.setdefault(k, v)
+    notes: list[str] = []
+    if keys.has("camera2_matrix"):
+        form, k1, d1, k2, d2, rk, tk = ("fringescan", "camera_matrix", "camera_distortion",
+                                        "camera2_matrix", "camera2_distortion", "R2", "T2")
+    elif keys.has("M1") and keys.has("M2"):
+        form, k1, d1, k2, d2, rk, tk = "opencv-stereo", "M1", "D1", "M2", "D2", "R", "T"
+        if not (keys.has("R") and keys.has("T")):
+            raise SessionError(f"{p.name} has the intrinsics M1 D1 M2 D2 but no extrinsics R, T "
+                               "(OpenCV's stereo sample writes them to extrinsics.yml: give it "
+                               "as extrinsics=, or merge the two files)")
+    elif keys.has("projector_matrix") or keys.has("M4") or keys.has("proj_int"):
+        raise SessionError(f"{p.name} is a camera-projector calibration (one camera): a "
+                           "two-camera session needs camera2_matrix ... R2 T2 or OpenCV's "
+                           "stereo M1 D1 M2 D2 R T of the two cameras")
+    else:
+        found = ", ".join(sorted(keys.values)[:12]) or "none"
+        raise SessionError(f"{p.name} is not a two-camera calibration (keys found: {found}); "
+                           "accepted: fringescan (camera_matrix ... camera2_matrix "
+                           "camera2_distortion camera2_size R2 T2) or OpenCV stereo "
+                           "(M1 D1 M2 D2 R T)")
+    K1, D1 = _matrix(keys, k1, "camera 1 matrix"), _distortion(keys, d1)
+    K2, D2 = _matrix(keys, k2, "camera 2 matrix"), _distortion(keys, d2)
+    R, _ = _rotation(keys, (rk,))
+    T = keys.array(tk, "translation camera 1 -> camera 2").ravel()
+    if T.size != 3:
+        raise SessionError(f"{p.name}: '{tk}' has {T.size} values, expected 3 (a translation)")
+    scale = 1000.0 if units == "m" else 1.0
+    T = T * scale
+    norm = float(np.linalg.norm(T))
+    if norm == 0:
+        raise SessionError(f"{p.name}: '{tk}' is zero: both cameras would sit at one point and "
+                           "nothing can be triangulated; the extrinsics were never calibrated")
+    if units is None and norm < MIN_BASELINE_MM:
+        raise SessionError(
+            f"{p.name}: '{tk}' has a baseline of {norm:.4g}, which in millimetres is too short "
+            "for a two-camera rig: it is almost surely in metres. Convert it with --units m (or "
+            f"say --units mm if {norm:.4g} mm is right)")
+    s1, s2 = _two_camera_sizes(keys, camera_size, camera2_size, notes)
+    projector = None
+    if form == "fringescan" and keys.has("projector_matrix"):
+        Rp, _ = _rotation(keys, ("R",))
+        Tp = keys.array("T", "translation camera 1 -> projector").ravel() * scale
+        ps = _size(keys, _PROJECTOR_SIZE_KEYS, "projector_width", "projector_height", None,
+                   "projector", "--projector", notes)
+        projector = PinholeModel(K=_matrix(keys, "projector_matrix", "projector matrix"),
+                                 dist=_distortion(keys, "projector_distortion"), size=ps,
+                                 R=Rp, t=Tp)
+    try:
+        cam1 = PinholeModel(K=K1, dist=D1, size=s1)
+        cam2 = PinholeModel(K=K2, dist=D2, size=s2, R=R, t=T)
+    except ValueError as exc:
+        raise SessionError(f"{p.name}: {exc}") from None
+    rms = {}
+    for k in ("camera", "camera2", "projector", "stereo", "camera_stereo"):
+        if keys.has(f"rms_{k}"):
+            rms[k] = float(keys.array(f"rms_{k}").ravel()[0])
+    src = keys.values.get("source")
+    source = str(src) if form == "fringescan" and isinstance(src, str) else (
+        f"imported from {p.name} ({form}, two cameras)")
+    return TwoCameraCalibration(cam1, cam2, projector, rms, source)
+
+
+def write_two_camera_calibration(path: str | os.PathLike, cal: TwoCameraCalibration) -> None:
+    """Write a two-camera calibration (atomically) as OpenCV FileStorage YAML.
+
+    Camera 1 and the projector (when calibrated) under the camera-projector
+    keys of :func:`~fringescan.processing.session.save_calibration`, so the file
+    also reads as camera 1 + projector; camera 2 under ``camera2_matrix``,
+    ``camera2_distortion``, ``camera2_size``, ``R2``, ``T2``
+    (``X_2 = R2 X_1 + T2``, mm); ``rms_*``, ``source``.
+
+    Examples
+    --------
+    >>> import tempfile, pathlib
+    >>> c1 = PinholeModel.from_fov((640, 480), 800.0)
+    >>> c2 = PinholeModel.from_fov((640, 480), 800.0, t=np.array([-150.0, 0, 0]))
+    >>> p = pathlib.Path(tempfile.mkdtemp()) / "two.yml"
+    >>> write_two_camera_calibration(p, TwoCameraCalibration(c1, c2, source="doc"))
+    >>> read_two_camera_calibration(p).camera2.t.tolist(), is_two_camera_calibration(p)
+    ([-150.0, 0.0, 0.0], True)
+    """
+    import datetime as _dt
+    import tempfile
+
+    import cv2
+
+    from fringescan.processing.session import _software_version
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix="." + path.stem + ".", suffix=".yml", dir=path.parent)
+    os.close(fd)
+    try:
+        fs = cv2.FileStorage(tmp, cv2.FILE_STORAGE_WRITE)
+        c1, c2, prj = cal.camera1, cal.camera2, cal.projector
+        fs.write("camera_matrix", c1.K)
+        fs.write("camera_distortion", c1.dist.reshape(1, 5))
+        fs.write("camera_size", np.array(c1.size, dtype=np.int32).reshape(1, 2))
+        fs.write("camera2_matrix", c2.K)
+        fs.write("camera2_distortion", c2.dist.reshape(1, 5))
+        fs.write("camera2_size", np.array(c2.size, dtype=np.int32).reshape(1, 2))
+        fs.write("R2", c2.R)
+        fs.write("T2", c2.t.reshape(3, 1))
+        if prj is not None:
+            fs.write("projector_matrix", prj.K)
+            fs.write("projector_distortion", prj.dist.reshape(1, 5))
+            fs.write("projector_size", np.array(prj.size, dtype=np.int32).reshape(1, 2))
+            fs.write("R", prj.R)
+            fs.write("T", prj.t.reshape(3, 1))
+        for k, v in cal.rms.items():
+            fs.write(f"rms_{k}", float(v))
+        fs.write("date", _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"))
+        fs.write("software_version", _software_version())
+        fs.write("source", cal.source or "unspecified")
+        fs.release()
         os.replace(tmp, path)
     finally:
         if os.path.exists(tmp):

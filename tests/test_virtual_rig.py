@@ -412,3 +412,63 @@ def test_cylinder_radius_end_to_end_through_the_processing_chain():
     # 254 mm calibrated cylinder (faceting sagitta 1.5e-4 mm).
     r = np.hypot(tri.points[ok, 0], tri.points[ok, 2] - 1100.0)
     assert abs(np.mean(r) - 127.0) < 0.064
+
+
+# --------------------------------------------------------------------------- second camera
+SECOND = {"center_mm": [1200.0, 0.0, 0.0]}  # the projector (600, 0, 0) between the cameras
+
+
+def test_a_second_camera_leaves_camera_one_bit_identical():
+    """Adding a second camera changes nothing of camera 1: truth, frames (same seed), dict."""
+    pattern = fringes(32.0, 4)[1]
+    one = VirtualRig("sphere", RigConfig(**SMALL), rng=5)
+    two = VirtualRig("sphere", RigConfig(**SMALL, second_camera=SECOND), rng=5)
+    assert (one.n_cameras, two.n_cameras) == (1, 2)
+    np.testing.assert_array_equal(one.render(pattern), two.render(pattern))
+    a, b = one.ground_truth(), two.ground_truth(0)
+    np.testing.assert_array_equal(a.points, b.points)
+    np.testing.assert_array_equal(a.mask, b.mask)
+    # one-camera rigs are described exactly as before (manifests, rig files)
+    assert "second_camera" not in RigConfig(**SMALL).to_dict()
+    d = two.config.to_dict()
+    assert d["second_camera"] == {"center_mm": [1200.0, 0.0, 0.0],
+                                  "target_mm": [0.0, 0.0, 1100.0],
+                                  "f_px": 2835.0 / 4, "size": [320, 256]}
+    assert RigConfig.from_dict(d) == two.config
+
+
+def test_second_camera_truth_is_its_own_ray_cast():
+    """Camera 2's truth: its points project onto its own pixel centres and lie on the sphere;
+    its rendered fringes decode to the projector column of those points."""
+    rig = VirtualRig("sphere", quiet(second_camera=SECOND))
+    gt = rig.ground_truth(1)
+    cam = rig.camera_model(1)
+    assert np.allclose(cam.center, [1200.0, 0.0, 0.0])
+    assert gt.mask.sum() > 1000
+    v, u = np.nonzero(gt.hit)
+    # float64 re-intersection of the hit triangle: the point is on the pixel's ray to
+    # rounding (1e-9 px, as the plane test's 1e-9 mm)
+    np.testing.assert_allclose(cam.project(gt.points[v, u]), np.stack([u, v], 1), atol=1e-6)
+    # 100 mm sphere about (0, 0, 1100): the mesh's facets lie at most their sagitta inside
+    # (-0.015 mm measured over camera 1's view, see test_devices), never outside
+    r = np.linalg.norm(gt.points[gt.hit] - [0.0, 0.0, 1100.0], axis=1)
+    assert np.all(r <= 50.0 + 1e-6) and np.all(r > 50.0 - 0.02)
+    # camera 2 sees the sphere from the other side of the projector: x of its points > 0 mostly
+    assert np.median(gt.points[gt.mask][:, 0]) > 0
+    wrapped, b, _ = decode(rig.render_sequence(fringes(32.0, 4), camera=1))
+    expect = 2 * np.pi * gt.projector_uv[..., 0] / 32.0
+    err = wrap(wrapped - expect)[gt.mask & (b > 0.1 * b.max())]
+    # noise-free: the error is the bilinear projector sampling (interpolation_phase_bound
+    # at 2 pi / 32) plus defocus symmetry (0); 16-bit levels add < 1e-4 rad
+    assert np.abs(err).max() < interpolation_phase_bound(2 * np.pi / 32) + 1e-3
+
+
+def test_second_camera_refusals_name_the_key():
+    with pytest.raises(ValueError, match="second_camera needs center_mm"):
+        RigConfig(second_camera={"target_mm": [0, 0, 1100]})
+    with pytest.raises(ValueError, match=r"second_camera: unknown keys \['centre_mm'\]"):
+        RigConfig(second_camera={"centre_mm": [1200, 0, 0]})
+    with pytest.raises(ValueError, match="second_camera.f_px must be finite and > 0"):
+        RigConfig(second_camera={"center_mm": [1200, 0, 0], "f_px": 0})
+    with pytest.raises(ValueError, match="this rig has no second_camera"):
+        VirtualRig("plane", RigConfig(camera_size=(8, 8))).render(np.zeros(PROJ_SHAPE), camera=1)
