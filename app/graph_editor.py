@@ -58,6 +58,7 @@ from PySide6.QtWidgets import (
     QPushButton,
     QSpinBox,
     QSplitter,
+    QToolButton,
     QTreeWidget,
     QTreeWidgetItem,
     QVBoxLayout,
@@ -75,9 +76,18 @@ __all__ = [
     "port_colour",
 ]
 
-NODE_WIDTH = 190.0
-PORT_SPACING = 20.0
-HEADER = 38.0
+NODE_WIDTH = 230.0
+PORT_SPACING = 24.0
+HEADER = 44.0
+#: Node and port text, points: 9 pt is the smallest a person reads at 100 % without effort.
+TITLE_PT, TEXT_PT = 10, 9
+#: Radius of a port's hit area, scene px: a 20 px target (at least 10 px needed).
+PORT_HIT_R = 10.0
+#: Height of the row of per-item (per-view) state chips of an aggregate node.
+ITEM_ROW = 22.0
+ZOOM_MIN, ZOOM_MAX = 0.2, 4.0
+MISSED_DROP = ("the link was dropped where there is no port: drop it on a port circle "
+               "of another node (outputs on the right, inputs on the left)")
 STATE_COLOURS = {
     "idle": "#3c4a5c", "running": "#8a6d1c", "done": "#2f6b3a", "cached": "#26607a",
     "failed": "#8b2c2c", "cancelled": "#5a5a5a", "unknown": "#6b2c6b",
@@ -177,6 +187,8 @@ class Worker(QThread):
     """
 
     progressed = Signal(float, str)
+    #: ``(node_id, item, state, detail)`` from :meth:`Graph.execute`'s observer
+    observed = Signal(str, object, str, str)
     succeeded = Signal(object)
     failed = Signal(str, object)
     was_cancelled = Signal()
@@ -223,7 +235,12 @@ class _PortItem(QGraphicsItem):
         return f"{self.node.node_id}.{self.name}"
 
     def boundingRect(self) -> QRectF:
-        return QRectF(-self.R - 2, -self.R - 2, 2 * self.R + 4, 2 * self.R + 4)
+        return QRectF(-PORT_HIT_R, -PORT_HIT_R, 2 * PORT_HIT_R, 2 * PORT_HIT_R)
+
+    def shape(self) -> QPainterPath:  # noqa: D102 - the hit area: larger than the drawn dot
+        path = QPainterPath()
+        path.addEllipse(QPointF(0, 0), PORT_HIT_R, PORT_HIT_R)
+        return path
 
     def paint(self, painter: QPainter, option: Any, widget: Any = None) -> None:
         painter.setRenderHint(QPainter.Antialiasing)
@@ -232,12 +249,12 @@ class _PortItem(QGraphicsItem):
         painter.setBrush(QBrush(brush) if not self.optional else QBrush(brush.darker(160)))
         painter.drawEllipse(QPointF(0, 0), self.R, self.R)
         painter.setPen(QColor("#e8e8e8"))
-        painter.setFont(QFont("Sans", 7))
+        painter.setFont(QFont("Sans", TEXT_PT))
         if self.is_output:
-            painter.drawText(QRectF(-NODE_WIDTH / 2 - 10, -8, NODE_WIDTH / 2, 16),
+            painter.drawText(QRectF(-NODE_WIDTH / 2 - 12, -10, NODE_WIDTH / 2, 20),
                              int(Qt.AlignRight | Qt.AlignVCenter), self.name)
         else:
-            painter.drawText(QRectF(10, -8, NODE_WIDTH / 2, 16),
+            painter.drawText(QRectF(12, -10, NODE_WIDTH / 2, 20),
                              int(Qt.AlignLeft | Qt.AlignVCenter), self.name)
 
 
@@ -255,6 +272,10 @@ class _NodeItem(QGraphicsItem):
         inputs = cls.inputs if cls else ()
         outputs = cls.outputs if cls else ()
         self.height = HEADER + PORT_SPACING * max(len(inputs), len(outputs), 1) + 12
+        #: per-item states (``"view 3"``) drawn as chips below the ports
+        self.item_states = editor.item_states.get(node_id, {})
+        if self.item_states or editor.is_aggregate(node_id):
+            self.height += ITEM_ROW
         self.ports: dict[tuple[str, str], _PortItem] = {}
         for i, p in enumerate(inputs):
             self.ports[("in", p.name)] = _PortItem(self, p.name, p.type, False, p.optional,
@@ -281,19 +302,44 @@ class _NodeItem(QGraphicsItem):
         painter.setBrush(QColor(STATE_COLOURS.get(state, STATE_COLOURS["idle"])))
         painter.drawRoundedRect(QRectF(0, 0, NODE_WIDTH, self.height), 6, 6)
         painter.setPen(QColor("#ffffff"))
-        painter.setFont(QFont("Sans", 9, QFont.Bold))
-        painter.drawText(QRectF(8, 2, NODE_WIDTH - 16, 18), int(Qt.AlignLeft | Qt.AlignVCenter),
+        painter.setFont(QFont("Sans", TITLE_PT, QFont.Bold))
+        painter.drawText(QRectF(8, 2, NODE_WIDTH - 16, 20), int(Qt.AlignLeft | Qt.AlignVCenter),
                          self.node_id)
-        painter.setFont(QFont("Sans", 7))
-        painter.drawText(QRectF(8, 18, NODE_WIDTH - 16, 14), int(Qt.AlignLeft | Qt.AlignVCenter),
+        painter.setFont(QFont("Sans", TEXT_PT))
+        painter.drawText(QRectF(8, 22, NODE_WIDTH - 16, 18), int(Qt.AlignLeft | Qt.AlignVCenter),
                          self.type_name + ("" if self.known else "  (unknown type)")
                          + (f"  [{state}]" if state not in ("idle", "unknown") else ""))
+        items = self.editor.item_states.get(self.node_id, {})
+        if items:
+            x, y = 6.0, self.height - 12 - ITEM_ROW
+            painter.setFont(QFont("Sans", TEXT_PT))
+            def order(kv: tuple) -> tuple:  # view 2 before view 10, whatever came first
+                tail = kv[0].rsplit(" ", 1)[-1]
+                return (0, int(tail), kv[0]) if tail.isdigit() else (1, 0, kv[0])
+
+            for name, (st, _why) in sorted(items.items(), key=order):
+                label = name.replace("view ", "")
+                w = max(22.0, 8.0 + 7.0 * len(label))
+                if x + w > NODE_WIDTH - 6:
+                    break
+                painter.setPen(Qt.NoPen)
+                painter.setBrush(QColor(STATE_COLOURS.get(st, STATE_COLOURS["idle"])).lighter(130))
+                painter.drawRoundedRect(QRectF(x, y, w, ITEM_ROW - 4), 3, 3)
+                painter.setPen(QColor("#ffffff"))
+                painter.drawText(QRectF(x, y, w, ITEM_ROW - 4), int(Qt.AlignCenter), label)
+                x += w + 3
         if state in ("running", "done", "cached"):
             painter.setPen(Qt.NoPen)
             painter.setBrush(QColor("#1b1b1b"))
             painter.drawRect(QRectF(6, self.height - 8, NODE_WIDTH - 12, 4))
             painter.setBrush(QColor("#7fd67f"))
             painter.drawRect(QRectF(6, self.height - 8, (NODE_WIDTH - 12) * frac, 4))
+
+    def item_tooltip(self) -> str:
+        """The per-item states in words (``view 1: failed: 3 of 14 frames missing``)."""
+        items = self.editor.item_states.get(self.node_id, {})
+        return "\n".join(f"{n}: {st}" + (f": {why}" if why else "")
+                         for n, (st, why) in items.items())
 
     def port_pos(self, kind: str, name: str) -> QPointF | None:
         item = self.ports.get((kind, name))
@@ -309,10 +355,12 @@ class _LinkItem(QGraphicsPathItem):
     def __init__(self, src: str, dst: str, ptype: str) -> None:
         super().__init__()
         self.src, self.dst = src, dst
-        self.setPen(QPen(port_colour(ptype), 2.2))
+        colour = port_colour(ptype)
+        colour.setAlpha(210)  # above the nodes, yet the node text shows through
+        self.setPen(QPen(colour, 2.6))
         self.setFlags(QGraphicsItem.ItemIsSelectable)
         self.setToolTip(f"{src} -> {dst} ({ptype})")
-        self.setZValue(0)
+        self.setZValue(2)  # drawn over the nodes it crosses: never hidden behind one
 
     def set_ends(self, a: QPointF, b: QPointF) -> None:
         path = QPainterPath(a)
@@ -322,7 +370,8 @@ class _LinkItem(QGraphicsPathItem):
 
 
 class _GraphView(QGraphicsView):
-    """Drag from a port to another to link them; drop anywhere else cancels."""
+    """Drag from a port to another to link them (a drop elsewhere says why nothing happened);
+    the wheel zooms about the cursor, a middle- or right-button drag (or Space + drag) pans."""
 
     def __init__(self, editor: GraphEditor) -> None:
         super().__init__(editor.scene)
@@ -330,8 +379,68 @@ class _GraphView(QGraphicsView):
         self.setRenderHint(QPainter.Antialiasing)
         self.setDragMode(QGraphicsView.RubberBandDrag)
         self.setBackgroundBrush(QColor("#23272e"))
+        self.setTransformationAnchor(QGraphicsView.AnchorUnderMouse)
         self._drag_port: _PortItem | None = None
         self._drag_line: QGraphicsLineItem | None = None
+        self._pan_from: Any = None
+        self._space = False
+        # messages on the canvas, where the eyes are (bottom left, over the nodes)
+        self.overlay = QLabel(self.viewport())
+        self.overlay.setWordWrap(True)
+        self.overlay.setAttribute(Qt.WA_TransparentForMouseEvents)
+        self.overlay.hide()
+
+    @property
+    def zoom(self) -> float:
+        """The scale of the canvas (1.0: 100 %)."""
+        return float(self.transform().m11())
+
+    def zoom_by(self, factor: float) -> None:
+        """Scale the canvas by ``factor`` (kept in ``[ZOOM_MIN, ZOOM_MAX]``)."""
+        target = min(max(self.zoom * factor, ZOOM_MIN), ZOOM_MAX)
+        f = target / self.zoom
+        self.scale(f, f)
+        self.editor._show_zoom()
+
+    def show_message(self, text: str, error: bool = False) -> None:
+        """Show ``text`` on the canvas (empty hides it)."""
+        if not text:
+            self.overlay.hide()
+            return
+        self.overlay.setText(text)
+        colour = "#ffb0b0" if error else "#e8f0ff"
+        self.overlay.setStyleSheet(f"QLabel {{ background: rgba(20, 22, 26, 215); "
+                                   f"color: {colour}; padding: 6px; border-radius: 4px; "
+                                   f"font-size: {TEXT_PT + 1}pt; }}")
+        self._place_overlay()
+        self.overlay.show()
+        self.overlay.raise_()
+
+    def _place_overlay(self) -> None:
+        vp = self.viewport().rect()
+        w = max(120, vp.width() - 16)
+        self.overlay.setFixedWidth(w)
+        self.overlay.adjustSize()
+        self.overlay.move(8, max(0, vp.height() - self.overlay.height() - 8))
+
+    def resizeEvent(self, event: Any) -> None:  # noqa: D102
+        super().resizeEvent(event)
+        if self.overlay.isVisible():
+            self._place_overlay()
+
+    def wheelEvent(self, event: Any) -> None:  # noqa: D102 - zoom about the cursor
+        steps = event.angleDelta().y() / 120.0
+        if steps:
+            self.zoom_by(1.15 ** steps)
+        event.accept()
+
+    def _pan_start(self, event: Any) -> bool:
+        pan = event.button() in (Qt.MiddleButton, Qt.RightButton) or (
+            self._space and event.button() == Qt.LeftButton)
+        if pan:
+            self._pan_from = event.position()
+            self.viewport().setCursor(Qt.ClosedHandCursor)
+        return pan
 
     def _port_at(self, pos: Any) -> _PortItem | None:
         for item in self.items(pos):
@@ -340,6 +449,9 @@ class _GraphView(QGraphicsView):
         return None
 
     def mousePressEvent(self, event: Any) -> None:
+        if self._pan_start(event):
+            event.accept()
+            return
         port = self._port_at(event.position().toPoint())
         if port is not None and event.button() == Qt.LeftButton:
             self._drag_port = port
@@ -352,6 +464,13 @@ class _GraphView(QGraphicsView):
         super().mousePressEvent(event)
 
     def mouseMoveEvent(self, event: Any) -> None:
+        if self._pan_from is not None:
+            d = event.position() - self._pan_from
+            self._pan_from = event.position()
+            self.horizontalScrollBar().setValue(self.horizontalScrollBar().value() - int(d.x()))
+            self.verticalScrollBar().setValue(self.verticalScrollBar().value() - int(d.y()))
+            event.accept()
+            return
         if self._drag_line is not None:
             p = self.mapToScene(event.position().toPoint())
             line = self._drag_line.line()
@@ -361,6 +480,11 @@ class _GraphView(QGraphicsView):
         super().mouseMoveEvent(event)
 
     def mouseReleaseEvent(self, event: Any) -> None:
+        if self._pan_from is not None:
+            self._pan_from = None
+            self.viewport().unsetCursor()
+            event.accept()
+            return
         if self._drag_line is not None:
             self.scene().removeItem(self._drag_line)
             self._drag_line = None
@@ -373,6 +497,8 @@ class _GraphView(QGraphicsView):
                     self.editor.connect_ports(end.ref, start.ref)
                 else:
                     self.editor._refuse("links go from an output to an input")
+            elif start is not None and end is None:
+                self.editor._say(MISSED_DROP, error=True)
             event.accept()
             return
         super().mouseReleaseEvent(event)
@@ -383,7 +509,20 @@ class _GraphView(QGraphicsView):
             self.editor.delete_selected()
             event.accept()
             return
+        if event.key() == Qt.Key_Space and not event.isAutoRepeat():
+            self._space = True
+        elif event.key() in (Qt.Key_Plus, Qt.Key_Equal):
+            self.zoom_by(1.25)
+        elif event.key() == Qt.Key_Minus:
+            self.zoom_by(1 / 1.25)
+        elif event.key() == Qt.Key_F:
+            self.editor.fit_view()
         super().keyPressEvent(event)
+
+    def keyReleaseEvent(self, event: Any) -> None:  # noqa: D102
+        if event.key() == Qt.Key_Space and not event.isAutoRepeat():
+            self._space = False
+        super().keyReleaseEvent(event)
 
 
 # --------------------------------------------------------------------------- undo
@@ -420,6 +559,8 @@ class ParamPanel(QWidget):
         self.editor = editor
         self.node_id: str | None = None
         self.widgets: dict[str, QWidget] = {}
+        self.decls: dict[str, Any] = {}
+        self.browse_buttons: dict[str, QToolButton] = {}
         outer = QVBoxLayout(self)
         self.title = QLabel("no node selected")
         self.title.setWordWrap(True)
@@ -437,7 +578,7 @@ class ParamPanel(QWidget):
         """Rebuild the form for ``node_id`` (None clears it)."""
         while self.form.rowCount():
             self.form.removeRow(0)
-        self.widgets = {}
+        self.widgets, self.decls, self.browse_buttons = {}, {}, {}
         self.message.setText("")
         self.node_id = node_id
         g = self.editor.graph
@@ -453,21 +594,16 @@ class ParamPanel(QWidget):
         self.title.setText(f"<b>{node_id}</b> ({cls.type_name} v{cls.version})<br>"
                            f"{cls.description}")
         values = g.params(node_id)
+        self.decls = {p.name: p for p in cls.params}
         for p in cls.params:
             w = self._widget(p, values.get(p.name))
-            tip = p.description or p.name
-            if p.range is not None:
-                tip += f"\nrange [{p.range[0]}, {p.range[1]}]" + (f" {p.unit}" if p.unit else "")
-            if p.unit:
-                tip += f"\nunit: {p.unit}"
-            if p.optional:
-                tip += "\nempty: automatic / not used"
-            if not p.affects_result:
-                tip += "\n(does not change the result)"
+            tip = p.help_text()
             w.setToolTip(tip)
-            label = QLabel(p.name + (f" [{p.unit}]" if p.unit else ""))
+            unit = p.shown_unit()
+            label = QLabel(p.display_label() + (f" ({unit})" if unit else ""))
             label.setToolTip(tip)
-            self.form.addRow(label, w)
+            label.setBuddy(w)
+            self.form.addRow(label, self._with_browse(p, w))
             self.widgets[p.name] = w
 
     def refresh_values(self) -> None:
@@ -479,9 +615,47 @@ class ParamPanel(QWidget):
         for name, w in self.widgets.items():
             w.blockSignals(True)
             try:
-                self._set_value(w, values.get(name))
+                self._set_value(w, self.decls[name].to_display(values.get(name)))
             finally:
                 w.blockSignals(False)
+
+    def _with_browse(self, p: Any, w: QWidget) -> QWidget:
+        """A path parameter's field with a Browse... button beside it."""
+        kind = p.path_kind()
+        if not kind or not isinstance(w, QLineEdit):
+            return w
+        host = QWidget()
+        row = QHBoxLayout(host)
+        row.setContentsMargins(0, 0, 0, 0)
+        row.addWidget(w, 1)
+        b = QToolButton()
+        b.setText("Browse...")
+        b.setObjectName(f"browse_{p.name}")
+        b.setToolTip({"folder": "choose a folder", "save": "choose the file to write"}.get(
+            kind, "choose a file"))
+        b.clicked.connect(lambda _=False, p=p, w=w: self.browse(p.name))
+        row.addWidget(b)
+        self.browse_buttons[p.name] = b
+        return host
+
+    #: replaced by tests; ``(kind, title, start) -> path or ""``
+    def ask_path(self, kind: str, title: str, start: str) -> str:
+        """Ask for a folder or file with the platform dialog."""
+        if kind == "folder":
+            return QFileDialog.getExistingDirectory(self, title, start)
+        if kind == "save":
+            return QFileDialog.getSaveFileName(self, title, start)[0]
+        return QFileDialog.getOpenFileName(self, title, start)[0]
+
+    def browse(self, name: str) -> None:
+        """Let the user pick the path of parameter ``name`` and set it (one undo step)."""
+        p = self.decls[name]
+        w = self.widgets[name]
+        chosen = self.ask_path(p.path_kind(), f"{p.display_label()} - {self.node_id}",
+                               w.text() if isinstance(w, QLineEdit) else "")
+        if chosen:
+            w.setText(chosen)
+            self._committer(name)(chosen)
 
     @staticmethod
     def _set_value(w: QWidget, value: Any) -> None:
@@ -510,32 +684,42 @@ class ParamPanel(QWidget):
             w.addItems([str(c) for c in p.choices or ()])
             w.setCurrentText(str(value))
             w.currentTextChanged.connect(commit)
+        elif p.type == "str" and p.choices:
+            # suggestions (built-in meshes, protocols) and still free text (a file)
+            w = QComboBox()
+            w.setEditable(True)
+            w.addItems([str(c) for c in p.choices])
+            w.setCurrentText(str(value))
+            w.activated.connect(lambda _i, w=w: commit(w.currentText()))
+            w.lineEdit().editingFinished.connect(lambda w=w: commit(w.currentText()))
         elif p.type == "float" and not p.optional:
             w = QDoubleSpinBox()
-            lo, hi = p.range if p.range is not None else (-1e12, 1e12)
-            w.setDecimals(4 if span_ok(p.range) else 6)
-            w.setRange(float(lo), float(hi))
-            span = float(hi) - float(lo)
+            rng = p.range if p.range is not None else (-1e12, 1e12)
+            lo, hi = sorted(float(p.to_display(r)) for r in rng)
+            w.setDecimals(4 if span_ok((lo, hi)) else 6)
+            w.setRange(lo, hi)
+            span = hi - lo
             w.setSingleStep(10 ** round(math.log10(span / 100))
                             if 0 < span < 1e11 else 0.1)
-            if p.unit:
-                w.setSuffix(f" {p.unit}")
-            w.setValue(float(value))
-            w.editingFinished.connect(lambda w=w: commit(w.value()))
+            if p.shown_unit():
+                w.setSuffix(f" {p.shown_unit()}")
+            w.setValue(float(p.to_display(value)))
+            w.editingFinished.connect(lambda w=w, p=p: commit(p.from_display(w.value())))
         elif p.type == "int" and not p.optional:
             w = QSpinBox()
             lo, hi = p.range if p.range is not None else (-(2**31), 2**31 - 1)
             w.setRange(int(max(lo, -(2**31))), int(min(hi, 2**31 - 1)))
-            if p.unit:
-                w.setSuffix(f" {p.unit}")
+            if p.shown_unit():
+                w.setSuffix(f" {p.shown_unit()}")
             w.setValue(int(value))
             w.editingFinished.connect(lambda w=w: commit(w.value()))
         else:
             w = QLineEdit()
             if p.optional:
                 w.setPlaceholderText("automatic")
-            self._set_value(w, value)
-            w.editingFinished.connect(lambda w=w, p=p: commit(self._parse_text(p, w.text())))
+            self._set_value(w, p.to_display(value))
+            w.editingFinished.connect(
+                lambda w=w, p=p: commit(p.from_display(self._parse_text(p, w.text()))))
         return w
 
     @staticmethod
@@ -597,6 +781,8 @@ class GraphEditor(QWidget):
     run_progress = Signal(float, str)
     run_finished = Signal(object)
     run_failed = Signal(str)
+    #: ``(node_id, item, state, why)``: one item of an aggregate node changed state
+    item_state_changed = Signal(str, str, str, str)
 
     def __init__(self, parent: QWidget | None = None, registry: Any = None,
                  document: Mapping | None = None) -> None:
@@ -609,7 +795,10 @@ class GraphEditor(QWidget):
         self.graph = Graph(registry=registry)
         self.layout_pos: dict[str, tuple[float, float]] = {}
         self.undo_stack = QUndoStack(self)
-        self.cache = ResultCache(max_entries=64, max_bytes=2 * 1024**3)
+        # a whole-session graph caches ~8 nodes per view: room for 12+ views, bounded by bytes
+        self.cache = ResultCache(max_entries=512, max_bytes=2 * 1024**3)
+        #: ``{node_id: {item: (state, why)}}``: per-view states of aggregate nodes
+        self.item_states: dict[str, dict[str, tuple[str, str]]] = {}
         self.last_results: dict | None = None
         self.last_message = ""
         # what the Run button passes as run-only parameter values (the window fills in
@@ -643,6 +832,11 @@ class GraphEditor(QWidget):
         self.run_button.clicked.connect(lambda: self.run(self.overrides_provider()
                                                          if self.overrides_provider else None))
         self.cancel_button.clicked.connect(self.cancel)
+        self.fit_button = QPushButton("Fit")
+        self.fit_button.setToolTip("show every node (F); wheel: zoom, middle/right drag or "
+                                   "Space + drag: pan, + / -: zoom")
+        self.fit_button.clicked.connect(self.fit_view)
+        self.zoom_label = QLabel("100 %")
         self.status = QLabel("")
         self.status.setWordWrap(True)
 
@@ -655,14 +849,22 @@ class GraphEditor(QWidget):
         rl = QVBoxLayout(right)
         rl.setContentsMargins(0, 0, 0, 0)
         rl.addWidget(self.params_panel, 1)
-        buttons = QHBoxLayout()
-        buttons.addWidget(self.run_button)
-        buttons.addWidget(self.cancel_button)
-        rl.addLayout(buttons)
         rl.addWidget(self.status)
+        # Run, Cancel and Fit sit in a fixed bar above the canvas: long messages go on the
+        # canvas (overlay) and below the parameters, so the buttons never move.
+        centre = QWidget()
+        cl = QVBoxLayout(centre)
+        cl.setContentsMargins(0, 0, 0, 0)
+        bar = QHBoxLayout()
+        for b in (self.run_button, self.cancel_button, self.fit_button):
+            bar.addWidget(b)
+        bar.addWidget(self.zoom_label)
+        bar.addStretch(1)
+        cl.addLayout(bar)
+        cl.addWidget(self.view, 1)
         split = QSplitter()
         split.addWidget(left)
-        split.addWidget(self.view)
+        split.addWidget(centre)
         split.addWidget(right)
         split.setSizes([230, 700, 290])
         lay = QVBoxLayout(self)
@@ -814,6 +1016,12 @@ class GraphEditor(QWidget):
         if self.view.transform().m11() > 1.0:
             self.view.resetTransform()
             self.view.centerOn(rect.center())
+        elif self.view.zoom < ZOOM_MIN:
+            self.view.zoom_by(1.0)  # clamps
+        self._show_zoom()
+
+    def _show_zoom(self) -> None:
+        self.zoom_label.setText(f"{100 * self.view.zoom:.0f} %")
 
     def showEvent(self, event: Any) -> None:  # noqa: D102
         super().showEvent(event)
@@ -835,11 +1043,45 @@ class GraphEditor(QWidget):
         if pos is None:
             xs = [p[0] for p in layout.values()] or [-NODE_WIDTH - 70.0]
             pos = (max(xs) + NODE_WIDTH + 70.0, 0.0)
+        pos = self.free_position(pos, self._node_height(g, nid))
         layout[nid] = [float(pos[0]), float(pos[1])]
         after["layout"] = layout
         self._push(f"add {nid}", after)
         self.view.ensureVisible(self._items[nid], 40, 40)
         return nid
+
+    def _node_height(self, g: Graph, node_id: str) -> float:
+        try:
+            cls = g.node_class(node_id)
+            n = max(len(cls.inputs), len(cls.outputs), 1)
+        except GraphError:
+            n = 1
+        return HEADER + PORT_SPACING * n + 12 + (ITEM_ROW if self.is_aggregate(node_id, g)
+                                                 else 0.0)
+
+    def free_position(self, pos: tuple[float, float], height: float,
+                      gap: float = 20.0) -> tuple[float, float]:
+        """The first place at or below/right of ``pos`` where a node of ``height`` overlaps
+        no other node (with ``gap`` px around), searched downwards then rightwards."""
+        rects = [it.sceneBoundingRect().adjusted(-gap, -gap, gap, gap)
+                 for it in self._items.values()]
+        x0, y0 = float(pos[0]), float(pos[1])
+        for col in range(40):
+            for row in range(40):
+                x = x0 + col * (NODE_WIDTH + 2 * gap)
+                y = y0 + row * 40.0
+                r = QRectF(x, y, NODE_WIDTH, height)
+                if not any(r.intersects(o) for o in rects):
+                    return x, y
+        return x0, y0
+
+    def is_aggregate(self, node_id: str, graph: Graph | None = None) -> bool:
+        """True for nodes that run a sub-graph per item (their per-item states are drawn)."""
+        g = graph or self.graph
+        try:
+            return bool(getattr(g.node_class(node_id), "aggregate", False))
+        except (KeyError, GraphError):
+            return False
 
     def remove_node(self, node_id: str) -> None:
         """Remove a node with its links."""
@@ -894,7 +1136,29 @@ class GraphEditor(QWidget):
         after = g.to_dict()
         after["layout"] = self.document()["layout"]
         self._push(f"set {node_id}.{name}", after, merge_key=f"{node_id}.{name}")
+        self.reset_states_from(node_id)
         return True, ""
+
+    def downstream(self, node_id: str) -> list[str]:
+        """``node_id`` and every node fed by it, directly or not."""
+        seen, todo = [], [node_id]
+        while todo:
+            n = todo.pop()
+            if n in seen:
+                continue
+            seen.append(n)
+            todo.extend(d.split(".")[0] for s, d in self.graph.links if s.split(".")[0] == n)
+        return seen
+
+    def reset_states_from(self, node_id: str) -> None:
+        """Forget the run states of ``node_id`` and everything downstream (their results no
+        longer match the parameters shown)."""
+        for n in self.downstream(node_id):
+            self._states.pop(n, None)
+            self.item_states.pop(n, None)
+            if n in self._items:
+                self._items[n].setToolTip(self._items[n].toolTip().split("\n\nlast run")[0])
+                self._items[n].update()
 
     def move_node(self, node_id: str, pos: tuple[float, float]) -> None:
         """Move a node to scene position ``pos`` (one undo step)."""
@@ -993,6 +1257,7 @@ class GraphEditor(QWidget):
         self.last_message = text
         self.status.setStyleSheet("color: #d04040" if error else "")
         self.status.setText(text)
+        self.view.show_message(text, error)
 
     def _refuse(self, text: str) -> None:
         self._say(f"link refused: {text}", error=True)
@@ -1027,14 +1292,17 @@ class GraphEditor(QWidget):
             return False
         self._order = g.topological_order()
         self._states = {n: ("idle", 0.0) for n in self._order}
+        self.item_states = {}
         cache = self.cache
         ov = copy.deepcopy(dict(overrides or {}))
 
         def work(progress: QtProgress) -> dict:
-            return g.execute(progress=progress, cache=cache, overrides=ov)
+            return g.execute(progress=progress, cache=cache, overrides=ov,
+                             observer=lambda *e: w.observed.emit(*e))
 
         w = Worker(work, self)
         w.progressed.connect(self._on_progress)
+        w.observed.connect(self._on_observed)
         w.succeeded.connect(self._on_done)
         w.failed.connect(self._on_failed)
         w.was_cancelled.connect(self._on_cancelled)
@@ -1065,6 +1333,17 @@ class GraphEditor(QWidget):
                 self._items[node_id].update()
         self.status.setText(f"{fraction * 100:3.0f}% {message}")
         self.run_progress.emit(fraction, message)
+
+    def _on_observed(self, node_id: str, item: Any, state: str, detail: str) -> None:
+        if item is None:
+            return  # node states come with the progress messages
+        self.item_states.setdefault(node_id, {})[str(item)] = (state, detail)
+        it = self._items.get(node_id)
+        if it is not None:
+            base = it.toolTip().split("\n\nlast run")[0]
+            it.setToolTip(base + "\n\nlast run:\n" + it.item_tooltip())
+            it.update()
+        self.item_state_changed.emit(node_id, str(item), state, detail)
 
     def _finish_states(self, state: str) -> None:
         for n, (s, f) in list(self._states.items()):

@@ -100,6 +100,7 @@ __all__ = [
     "Param",
     "PluginError",
     "Port",
+    "ExecutionContext",
     "ResultCache",
     "content_hash",
     "register_port_type",
@@ -127,6 +128,16 @@ PORT_TYPES: dict[str, str] = {
 }
 
 PARAM_TYPES = ("float", "int", "bool", "str", "choice", "list[float]")
+#: ``(stored unit, display unit) -> factor``: a node declares ``unit="rad",
+#: display_unit="deg"`` and front ends show and accept degrees.
+DISPLAY_SCALES: dict[tuple[str, str], float] = {
+    ("rad", "deg"): 180.0 / math.pi, ("mm", "um"): 1000.0, ("mm", "m"): 1e-3,
+    ("m", "mm"): 1000.0, ("s", "ms"): 1000.0, ("", "%"): 100.0,
+}
+#: Unit symbols in words, for tooltips.
+UNIT_WORDS = {"mm": "millimetres (mm)", "um": "micrometres (um)", "m": "metres (m)",
+              "rad": "radians (rad)", "deg": "degrees", "px": "pixels (px)",
+              "counts": "camera counts", "s": "seconds", "ms": "milliseconds", "%": "percent"}
 
 _IDENT = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
 _TYPE_NAME = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*(\.[A-Za-z_][A-Za-z0-9_]*)*$")
@@ -169,6 +180,12 @@ def _is_number(v: Any) -> bool:
     return isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(
         v, (bool, np.bool_)
     )
+
+
+def _scalable(v: Any) -> bool:
+    if isinstance(v, (list, tuple)):
+        return all(_is_number(x) for x in v)
+    return _is_number(v)
 
 
 @dataclass(frozen=True)
@@ -219,6 +236,116 @@ class Param:
     description: str = ""
     affects_result: bool = True
     optional: bool = False
+    label: str = ""
+    display_unit: str = ""
+    kind: str = ""
+
+    def display_label(self) -> str:
+        """The name a person reads: ``label``, or the identifier in words.
+
+        Examples
+        --------
+        >>> Param("min_fitness", "float", 0.3).display_label()
+        'min fitness'
+        >>> Param("eps", "float", 1.0, label="neighbourhood radius").display_label()
+        'neighbourhood radius'
+        """
+        return self.label or self.name.replace("_", " ")
+
+    def shown_unit(self) -> str:
+        """The unit values are shown in (``display_unit`` when declared, else ``unit``)."""
+        return self.display_unit or self.unit
+
+    def display_scale(self) -> float:
+        """Factor from the stored unit to :meth:`shown_unit` (1 when they are the same).
+
+        Examples
+        --------
+        >>> round(Param("a", "float", 0.0, unit="rad", display_unit="deg").display_scale(), 4)
+        57.2958
+        """
+        if not self.display_unit or self.display_unit == self.unit:
+            return 1.0
+        return DISPLAY_SCALES[(self.unit, self.display_unit)]
+
+    def to_display(self, value: Any) -> Any:
+        """A stored value in display units (numbers scaled, others unchanged)."""
+        k = self.display_scale()
+        if k == 1.0 or not _scalable(value):
+            return value
+        if isinstance(value, (list, tuple)):
+            return [float(v) * k for v in value]
+        return float(value) * k
+
+    def from_display(self, value: Any) -> Any:
+        """A value typed in display units, back in the stored unit."""
+        k = self.display_scale()
+        if k == 1.0 or not _scalable(value):
+            return value  # text that is no number is left for validate() to refuse
+        if isinstance(value, (list, tuple)):
+            return [float(v) / k for v in value]
+        return float(value) / k
+
+    def path_kind(self) -> str:
+        """``"folder"``, ``"file"``, ``"save"`` for path parameters, ``""`` otherwise.
+
+        ``kind`` when declared; else a ``str`` parameter called ``path``,
+        ``session`` or ``reference``, or described as a folder or file, is one
+        (so nodes declared before ``kind`` existed get a browse button too).
+
+        Examples
+        --------
+        >>> Param("path", "str", "", description="session folder").path_kind()
+        'folder'
+        >>> Param("reference", "str", "", description="reference mesh file").path_kind()
+        'file'
+        >>> Param("name", "str", "points").path_kind()
+        ''
+        """
+        if self.kind:
+            return self.kind
+        if self.type != "str":
+            return ""
+        words = self.description.lower()
+        if "folder" in words or "directory" in words:
+            return "folder"
+        if "output file" in words:
+            return "save"
+        if "file" in words or self.name in ("path", "session", "reference"):
+            return "file"
+        return ""
+
+    def range_text(self) -> str:
+        """The range in display units, in words (``""`` without a range).
+
+        Examples
+        --------
+        >>> Param("t", "float", 1.0, range=(0.0, 3.141592653589793), unit="rad",
+        ...       display_unit="deg").range_text()
+        'from 0 to 180 deg'
+        """
+        if self.range is None:
+            return ""
+        lo, hi = (self.to_display(v) for v in self.range)
+        u = self.shown_unit()
+        return f"from {lo:.6g} to {hi:.6g}" + (f" {u}" if u else "")
+
+    def help_text(self) -> str:
+        """Tooltip text: label, description, unit, range, default, in words."""
+        lines = [self.display_label() + (f" ({self.name})" if self.label else "")]
+        if self.description:
+            lines.append(self.description)
+        if self.shown_unit():
+            lines.append(f"unit: {UNIT_WORDS.get(self.shown_unit(), self.shown_unit())}")
+        if self.range is not None:
+            lines.append(f"allowed: {self.range_text()}")
+        if self.type == "choice" and self.choices:
+            lines.append("one of: " + ", ".join(self.choices))
+        if self.optional:
+            lines.append("leave empty for automatic / not used")
+        if not self.affects_result:
+            lines.append("does not change the result")
+        return "\n".join(lines)
 
     def _range_text(self) -> str:
         lo, hi = self.range  # type: ignore[misc]
@@ -309,8 +436,20 @@ class Param:
         if self.type == "choice":
             if not self.choices or not all(isinstance(c, str) for c in self.choices):
                 raise PluginError(f"parameter {self.name!r}: a choice needs str choices")
+        elif self.type == "str" and self.choices is not None:
+            # suggestions of a free text (a built-in mesh name or a mesh file)
+            if not all(isinstance(c, str) for c in self.choices):
+                raise PluginError(f"parameter {self.name!r}: suggestions must be str")
         elif self.choices is not None:
-            raise PluginError(f"parameter {self.name!r}: choices only apply to type 'choice'")
+            raise PluginError(f"parameter {self.name!r}: choices only apply to types "
+                              "'choice' and 'str' (suggestions)")
+        if self.display_unit and (self.unit, self.display_unit) not in DISPLAY_SCALES \
+                and self.display_unit != self.unit:
+            raise PluginError(f"parameter {self.name!r}: cannot show {self.unit!r} as "
+                              f"{self.display_unit!r} (known: {sorted(DISPLAY_SCALES)})")
+        if self.kind not in ("", "folder", "file", "save"):
+            raise PluginError(f"parameter {self.name!r}: kind must be '', 'folder', 'file' "
+                              f"or 'save', got {self.kind!r}")
         try:
             self.validate(self.default)
         except ValueError as exc:
@@ -406,9 +545,16 @@ class Node:
     outputs: ClassVar[tuple[Port, ...]] = ()
     params: ClassVar[tuple[Param, ...]] = ()
     cacheable: ClassVar[bool] = True
+    #: True for a node that runs a sub-graph per item (per view) and reports each item's
+    #: state through :attr:`context` (editors draw those states on the node).
+    aggregate: ClassVar[bool] = False
     #: The id of this instance in the running graph (set by :meth:`Graph.execute`), so a
     #: message can name the exact override, e.g. ``--set unwrap.extent_px=1920``.
     node_id: str = ""
+    #: What :meth:`Graph.execute` lends a running node (an :class:`ExecutionContext`): the
+    #: run's cache and registry, so an aggregate node can run a sub-graph per item with the
+    #: same cache, and ``report`` for per-item states (``"view 3"``: done, failed, cached).
+    context: ExecutionContext | None = None
 
     def __init_subclass__(cls, **kwargs: Any) -> None:
         super().__init_subclass__(**kwargs)
@@ -661,6 +807,33 @@ class ResultCache:
 
 
 # --------------------------------------------------------------------------- the graph
+@dataclass
+class ExecutionContext:
+    """What a running node may use besides its inputs (see :attr:`Node.context`).
+
+    Attributes
+    ----------
+    cache : ResultCache or None
+        The run's cache (a sub-graph run with it shares cached results).
+    registry : Registry
+        Where the running graph looks up node types.
+    node_id : str
+        The running node.
+    observer : callable or None
+        ``observer(node_id, item, state, detail)`` of :meth:`Graph.execute`.
+    """
+
+    cache: ResultCache | None
+    registry: Any
+    node_id: str
+    observer: Any = None
+
+    def report(self, item: str, state: str, detail: str = "") -> None:
+        """State of one item of an aggregate node (``"view 3"``, ``"done"``, why)."""
+        if self.observer is not None:
+            self.observer(self.node_id, item, state, detail)
+
+
 @dataclass
 class _NodeEntry:
     id: str
@@ -1207,8 +1380,8 @@ class Graph:
         return hashlib.blake2b(blob.encode(), digest_size=20).hexdigest()
 
     def execute(self, progress: Progress | None = None, cache: ResultCache | None = None,
-                overrides: Mapping[str, Mapping[str, Any]] | None = None
-                ) -> dict[str, dict[str, Any]]:
+                overrides: Mapping[str, Mapping[str, Any]] | None = None,
+                observer: Any = None) -> dict[str, dict[str, Any]]:
         """Run every node in topological order.
 
         Parameters
@@ -1221,6 +1394,11 @@ class Graph:
             Reused results of cacheable nodes whose key is unchanged.
         overrides : {node_id: {param: value}}, optional
             Parameter values for this run only (validated like :meth:`set_param`).
+        observer : callable, optional
+            ``observer(node_id, item, state, detail)``: each node's state
+            (``item`` None; ``"running"``, ``"done"``, ``"cached"``, ``"failed"``
+            with the reason) and the per-item states aggregate nodes report
+            through :attr:`Node.context` (``item`` e.g. ``"view 3"``).
 
         Returns
         -------
@@ -1274,9 +1452,12 @@ class Graph:
                 out = cache.get(key)
             if out is None:
                 sub.update(0.0, "running")
+                if observer is not None:
+                    observer(node_id, None, "running", "")
                 try:
                     node = node_cls()
                     node.node_id = node_id
+                    node.context = ExecutionContext(cache, self.registry, node_id, observer)
                     out = node.run(inputs, run_params[node_id], sub)
                     if not isinstance(out, Mapping):
                         raise TypeError(f"run() returned {type(out).__name__}, not a dict")
@@ -1290,13 +1471,19 @@ class Graph:
                 except Cancelled:
                     raise
                 except Exception as exc:
+                    if observer is not None:
+                        observer(node_id, None, "failed", f"{type(exc).__name__}: {exc}")
                     raise GraphError(f"node {node_id!r} ({entry.type}) failed: "
                                      f"{type(exc).__name__}: {exc}", node_id) from exc
                 if key is not None:
                     cache.put(key, out)
                 sub.update(1.0, "done")
+                if observer is not None:
+                    observer(node_id, None, "done", "")
             else:
                 sub.update(1.0, "cached")
+                if observer is not None:
+                    observer(node_id, None, "cached", "")
             results[node_id] = out
             if cache is not None:
                 for port, value in out.items():

@@ -127,8 +127,8 @@ def test_edit_refuse_undo_redo_save_reload(editor, qtbot, tmp_path, shots):
     for p in declared:
         tip = panel.widgets[p.name].toolTip()
         assert p.description in tip
-        if p.range is not None:
-            assert f"range [{p.range[0]}, {p.range[1]}]" in tip
+        if p.range is not None:  # in words and display units, never "[1.0, 1000000.0]"
+            assert f"allowed: {p.range_text()}" in tip and "[" not in tip
     ok, msg = editor.set_param(src, "view", -1)
     assert not ok and "must lie in [0, 100000]" in msg
     ok, _ = editor.set_param(src, "view", 3)
