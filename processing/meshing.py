@@ -16,8 +16,17 @@ __all__ = [
     "Mesh",
     "blend_vertex_colors",
     "compare_meshes",
+    "decimate_components",
     "decimate_mesh",
+    "fill_holes",
     "fill_holes_fan",
+    "filled_report",
+    "flag_filled",
+    "measured_tolerance_mm",
+    "mesh_components",
+    "remove_inner_shells",
+    "sample_surface",
+    "surface_distance",
     "fuse_views",
     "mesh_properties",
     "poisson_mesh",
@@ -39,12 +48,24 @@ class Mesh:
         Vertex indices, counter-clockwise seen from outside.
     vertex_normals : (V, 3) float64 or None
     vertex_colors : (V, 3) float64 in [0, 1] or None
+    vertex_distance_mm : (V,) float64 or None
+        Distance of each vertex to the nearest measured point, mm
+        (:func:`flag_filled`).
+    vertex_filled : (V,) bool or None
+        True where the vertex lies farther than the measured tolerance from
+        every measured point (invented surface), False where it was measured.
+    triangle_filled : (F,) bool or None
+        True for triangles a hole filler made or whose centroid lies farther
+        than the tolerance from every measured point.
     """
 
     vertices: np.ndarray
     triangles: np.ndarray
     vertex_normals: np.ndarray | None = None
     vertex_colors: np.ndarray | None = None
+    vertex_distance_mm: np.ndarray | None = None
+    vertex_filled: np.ndarray | None = None
+    triangle_filled: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         self.vertices = np.asarray(self.vertices, dtype=np.float64)
@@ -63,6 +84,20 @@ class Mesh:
                 if v.shape != self.vertices.shape:
                     raise ValueError(f"{attr} must be {self.vertices.shape}, got {v.shape}")
                 setattr(self, attr, v)
+        for attr, n, dt in (("vertex_distance_mm", len(self.vertices), np.float64),
+                            ("vertex_filled", len(self.vertices), bool),
+                            ("triangle_filled", len(self.triangles), bool)):
+            v = getattr(self, attr)
+            if v is not None:
+                v = np.asarray(v, dtype=dt)
+                if v.shape != (n,):
+                    raise ValueError(f"{attr} must be ({n},), got {v.shape}")
+                setattr(self, attr, v)
+
+    @property
+    def has_fill_flags(self) -> bool:
+        """Whether the measured/filled flags are known (:func:`flag_filled`)."""
+        return self.vertex_filled is not None and self.triangle_filled is not None
 
     def to_open3d(self) -> Any:
         """An ``open3d.geometry.TriangleMesh`` copy."""
@@ -169,7 +204,10 @@ def fill_holes_fan(vertices: np.ndarray, triangles: np.ndarray
     A boundary edge is a directed edge ``a -> b`` whose reverse belongs to no
     triangle; following ``a -> b -> ...`` visits each loop. Suited to the
     small, nearly planar holes left by density trimming and at the octree
-    boundary; large non-planar holes get a coarse patch.
+    boundary; large non-planar holes get a coarse patch. Where two holes touch
+    at a vertex, the spoke to it carries four triangles (a non-manifold edge):
+    :func:`fill_holes` (minimum-area, no new vertex) is what
+    :func:`poisson_mesh` uses; this one is kept for comparison.
 
     Examples
     --------
@@ -216,10 +254,520 @@ def fill_holes_fan(vertices: np.ndarray, triangles: np.ndarray
     return np.concatenate(new_v), np.concatenate(new_f)
 
 
+def _merged_faces(vertices: np.ndarray, triangles: np.ndarray) -> np.ndarray:
+    """Triangles re-indexed onto vertices merged at 1e-8 mm (trimesh's ``tol.merge``).
+
+    A surface that meets itself at duplicated vertices is one surface for
+    every reader that merges on import (trimesh, CAD systems), so edges are
+    counted after this merge."""
+    if len(vertices) == 0:
+        return triangles
+    key = np.round(np.asarray(vertices, np.float64), 8)
+    _, inverse = np.unique(key, axis=0, return_inverse=True)
+    return inverse.ravel()[triangles]
+
+
+def mesh_components(triangles: np.ndarray, n_vertices: int | None = None) -> np.ndarray:
+    """Connected component (0, 1, ...) of each triangle; triangles sharing a vertex connect.
+
+    Examples
+    --------
+    >>> mesh_components(np.array([[0, 1, 2], [2, 3, 4], [5, 6, 7]])).tolist()
+    [0, 0, 1]
+    """
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    f = np.asarray(triangles, dtype=np.int64)
+    if len(f) == 0:
+        return np.zeros(0, np.int64)
+    n = int(f.max()) + 1 if n_vertices is None else int(n_vertices)
+    rows = np.concatenate([f[:, 0], f[:, 1]])
+    cols = np.concatenate([f[:, 1], f[:, 2]])
+    g = coo_matrix((np.ones(len(rows)), (rows, cols)), shape=(n, n))
+    _, labels = connected_components(g, directed=False)
+    # number components by their first triangle, so the order is stable
+    lab = labels[f[:, 0]]
+    _, first, inv = np.unique(lab, return_index=True, return_inverse=True)
+    order = np.argsort(np.argsort(first))
+    return order[inv.ravel()].astype(np.int64)
+
+
+def _signed_volumes(v: np.ndarray, f: np.ndarray, comp: np.ndarray, n: int) -> np.ndarray:
+    a, b, c = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
+    vol = np.einsum("ij,ij->i", np.cross(a, b), c) / 6.0
+    return np.bincount(comp, weights=vol, minlength=n)
+
+
+def _boundary_loops(triangles: np.ndarray) -> list[list[int]]:
+    """Simple boundary loops (directed edges without a reverse), split at repeated vertices."""
+    f = triangles
+    directed = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
+    n = int(f.max()) + 1 if len(f) else 1
+    code = directed[:, 0] * n + directed[:, 1]
+    rev = directed[:, 1] * n + directed[:, 0]
+    bnd = directed[~np.isin(code, rev)]
+    nxt: dict[int, list[int]] = {}
+    for a, b in bnd.tolist():
+        nxt.setdefault(a, []).append(b)
+    loops = []
+    while nxt:
+        start = next(iter(nxt))
+        walk = [start]
+        cur = start
+        while True:
+            outs = nxt.get(cur)
+            if not outs:
+                break
+            b = outs.pop()
+            if not outs:
+                del nxt[cur]
+            if b == start:
+                break
+            walk.append(b)
+            cur = b
+        # a vertex visited twice (two holes touching at it) splits the walk into simple loops
+        stack: list[int] = []
+        where: dict[int, int] = {}
+        for x in walk:
+            if x in where:
+                k = where[x]
+                sub = stack[k:]
+                if len(sub) >= 3:
+                    loops.append(sub)
+                for y in stack[k + 1:]:
+                    where.pop(y, None)
+                del stack[k + 1:]
+            else:
+                where[x] = len(stack)
+                stack.append(x)
+        if len(stack) >= 3:
+            loops.append(stack)
+    return loops
+
+
+def _min_area_fill(pts: np.ndarray, forbidden: np.ndarray) -> np.ndarray | None:
+    """Minimum-area triangulation of a closed polygon (Liepa 2003), by dynamic programming.
+
+    ``pts`` (n, 3) the loop in order; ``forbidden`` (n, n) bool, chords that
+    may not be used (edges the mesh already has: using one would give it a
+    third triangle). Returns (n - 2, 3) local indices wound ``(i, k, j)`` with
+    ``i < k < j`` along the loop, or None when every triangulation needs a
+    forbidden chord."""
+    n = len(pts)
+    cost = np.full((n, n), np.inf)
+    idx = np.arange(n - 1)
+    cost[idx, idx + 1] = 0.0
+    arg = np.full((n, n), -1, np.int64)
+    for gap in range(2, n):
+        i = np.arange(0, n - gap)
+        j = i + gap
+        k = i[:, None] + np.arange(1, gap)[None, :]  # (m, gap - 1)
+        cr = np.cross(pts[k] - pts[i][:, None], pts[j][:, None] - pts[i][:, None])
+        area = 0.5 * np.linalg.norm(cr, axis=2)
+        tot = cost[i[:, None], k] + cost[k, j[:, None]] + area
+        best = np.argmin(tot, axis=1)
+        val = tot[np.arange(len(i)), best]
+        # the closing chord (0, n-1) is a loop edge, not a chord
+        bad = forbidden[i, j] & ~((i == 0) & (j == n - 1))
+        val[bad] = np.inf
+        cost[i, j] = val
+        arg[i, j] = k[np.arange(len(i)), best]
+    if not np.isfinite(cost[0, n - 1]):
+        return None
+    out = []
+    todo = [(0, n - 1)]
+    while todo:
+        i, j = todo.pop()
+        if j - i < 2:
+            continue
+        k = int(arg[i, j])
+        out.append((i, k, j))
+        todo += [(i, k), (k, j)]
+    return np.asarray(out, dtype=np.int64)
+
+
+def fill_holes(vertices: np.ndarray, triangles: np.ndarray, *, max_edges: int = 1000
+               ) -> tuple[np.ndarray, np.ndarray, list[dict]]:
+    """Close boundary loops by minimum-area triangulations that keep the mesh manifold.
+
+    Parameters
+    ----------
+    vertices : (V, 3) float
+    triangles : (F, 3) int
+    max_edges : int
+        Loops with more boundary edges are left open (the dynamic programme
+        costs ``n^3 / 6`` area evaluations: 0.17 billion at 1000 edges).
+
+    Returns
+    -------
+    triangles : (F + B, 3) int64
+        The input triangles followed by the new ones (no vertex is added).
+    filled : (F + B,) bool
+        True for the new triangles.
+    open_loops : list of dict
+        The loops left open: ``edges``, ``perimeter_mm`` and ``reason``.
+
+    Notes
+    -----
+    Each loop (split where two holes touch at a vertex, so it is simple) is
+    triangulated over its own vertices with the least total area (Liepa,
+    "Filling holes in meshes", SGP 2003) and wound against the loop's
+    triangles. A chord that is already a mesh edge is excluded: a third
+    triangle on an edge is what made the former centroid fans non-manifold.
+
+    Examples
+    --------
+    >>> v = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]], float)
+    >>> f = np.array([[0, 2, 1], [0, 1, 3], [0, 3, 2]])
+    >>> f2, filled, left = fill_holes(v, f)
+    >>> f2[filled].tolist(), left, mesh_properties(Mesh(v, f2))["watertight"]
+    ([[3, 1, 2]], [], True)
+    """
+    v = np.asarray(vertices, dtype=np.float64)
+    f = np.asarray(triangles, dtype=np.int64)
+    if len(f) == 0:
+        return f, np.zeros(0, bool), []
+    loops = _boundary_loops(f)
+    if not loops:
+        return f, np.zeros(len(f), bool), []
+    und = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1)
+    nv = len(v)
+    edge_set = np.unique(und[:, 0] * nv + und[:, 1])
+    new, left = [], []
+    for loop in loops:
+        idx = np.asarray(loop, dtype=np.int64)
+        n = len(idx)
+        perim = float(np.linalg.norm(v[idx] - v[np.roll(idx, -1)], axis=1).sum())
+        if n > max_edges:
+            left.append({"edges": n, "perimeter_mm": perim,
+                         "reason": f"more than {max_edges} edges"})
+            continue
+        a, b = np.minimum.outer(idx, idx), np.maximum.outer(idx, idx)
+        forbidden = np.isin(a * nv + b, edge_set)
+        tri = _min_area_fill(v[idx], forbidden)
+        if tri is None:
+            left.append({"edges": n, "perimeter_mm": perim,
+                         "reason": "every triangulation reuses an existing edge"})
+            continue
+        # the loop runs along its triangles' edges a -> b; the fill must run b -> a
+        new.append(idx[tri[:, ::-1]])
+    if not new:
+        return f, np.zeros(len(f), bool), left
+    add = np.concatenate(new)
+    return (np.concatenate([f, add]),
+            np.concatenate([np.zeros(len(f), bool), np.ones(len(add), bool)]), left)
+
+
+_fill_holes_dp = fill_holes  # poisson_mesh's ``fill_holes`` argument shadows the name
+
+
+def remove_inner_shells(mesh: Mesh) -> tuple[Mesh, list[dict]]:
+    """Remove components that are inside-out (negative volume) or enclosed by another component.
+
+    A scanner sees only outer surfaces, so a shell inside the object (Poisson
+    closes one where views disagree) or an inverted one cannot be measured
+    surface; CAD would subtract it from the solid.
+
+    Returns
+    -------
+    mesh : Mesh
+        Without those components (unreferenced vertices dropped, attributes kept).
+    removed : list of dict
+        ``triangles``, ``volume_mm3`` and ``reason`` of each removed component.
+
+    Examples
+    --------
+    >>> import open3d as o3d
+    >>> big = Mesh.from_open3d(o3d.geometry.TriangleMesh.create_sphere(10.0, 10))
+    >>> small = Mesh.from_open3d(o3d.geometry.TriangleMesh.create_sphere(2.0, 6))
+    >>> both = Mesh(np.vstack([big.vertices, small.vertices]),
+    ...             np.vstack([big.triangles, small.triangles[:, ::-1] + len(big.vertices)]))
+    >>> out, removed = remove_inner_shells(both)
+    >>> len(out.triangles) == len(big.triangles), removed[0]["reason"]
+    (True, 'inside-out (negative volume)')
+    """
+    keep, removed = _inner_shell_mask(mesh)
+    if keep.all():
+        return mesh, []
+    return _subset(mesh, keep), removed
+
+
+def _inner_shell_mask(mesh: Mesh) -> tuple[np.ndarray, list[dict]]:
+    """(F,) triangles to keep and the description of the removed inner shells."""
+    import open3d as o3d
+
+    v, f = mesh.vertices, mesh.triangles
+    if len(f) == 0:
+        return np.ones(0, bool), []
+    comp = mesh_components(f, len(v))
+    n = int(comp.max()) + 1
+    vol = _signed_volumes(v, f, comp, n)
+    counts = np.bincount(comp, minlength=n)
+    drop = np.zeros(n, bool)
+    removed = []
+    for c in range(n):
+        if vol[c] < 0:
+            drop[c] = True
+            removed.append({"triangles": int(counts[c]), "volume_mm3": float(vol[c]),
+                            "reason": "inside-out (negative volume)"})
+    outer = [c for c in np.argsort(-vol) if not drop[c] and vol[c] > 0]
+    if len(outer) > 1:
+        for c in outer[1:]:
+            pts = v[np.unique(f[comp == c])].astype(np.float32)
+            for o in outer:
+                if o == c or drop[o] or vol[o] <= vol[c]:
+                    continue
+                scene = o3d.t.geometry.RaycastingScene()
+                sub = f[comp == o]
+                scene.add_triangles(o3d.core.Tensor(v.astype(np.float32)),
+                                    o3d.core.Tensor(sub.astype(np.uint32)))
+                occ = scene.compute_occupancy(o3d.core.Tensor(pts)).numpy()
+                if occ.mean() > 0.99:  # every vertex inside (a ray-parity test, float32)
+                    drop[c] = True
+                    removed.append({"triangles": int(counts[c]), "volume_mm3": float(vol[c]),
+                                    "reason": f"enclosed by component {int(o)}"})
+                    break
+    return ~drop[comp], removed
+
+
+def _subset(mesh: Mesh, keep_tri: np.ndarray) -> Mesh:
+    """The mesh restricted to some triangles, unreferenced vertices dropped, attributes kept."""
+    f = mesh.triangles[keep_tri]
+    used = np.unique(f)
+    remap = np.full(len(mesh.vertices), -1, np.int64)
+    remap[used] = np.arange(len(used))
+
+    def sel(a: np.ndarray | None) -> np.ndarray | None:
+        return None if a is None else a[used]
+
+    return Mesh(mesh.vertices[used], remap[f], sel(mesh.vertex_normals), sel(mesh.vertex_colors),
+                sel(mesh.vertex_distance_mm), sel(mesh.vertex_filled),
+                None if mesh.triangle_filled is None else mesh.triangle_filled[keep_tri])
+
+
+def measured_tolerance_mm(points: np.ndarray, cell_mm: float = 0.0) -> float:
+    """Distance within which a surface point counts as measured: ``max(2 s99, cell)``.
+
+    ``s99`` is the 99th percentile of the measured points' nearest-neighbour
+    spacing. On a camera's grid of spacing ``s`` the farthest a surface point
+    between samples lies from one is ``s / sqrt(2)``; in randomly scattered
+    samples of density ``l`` the chance that a point has none within ``r``
+    is ``exp(-l pi r^2)``, below 1e-8 at twice ``s99``. The reconstructed
+    surface sits within half a Poisson cell of the samples, hence the cell.
+    The middle of any hole wider than twice the tolerance is flagged.
+
+    Examples
+    --------
+    >>> x, y = np.meshgrid(np.arange(10.0), np.arange(10.0))
+    >>> measured_tolerance_mm(np.stack([x.ravel(), y.ravel(), 0 * x.ravel()], 1))
+    2.0
+    """
+    from scipy.spatial import cKDTree
+
+    p = np.asarray(points, dtype=np.float64)
+    if len(p) < 2:
+        raise ValueError("need at least two measured points to estimate their spacing")
+    sub = p[:: max(1, len(p) // 20000)]  # the percentile needs no more than 20k samples
+    d, _ = cKDTree(p).query(sub, k=2)
+    return float(max(2.0 * np.percentile(d[:, 1], 99), cell_mm))
+
+
+def flag_filled(mesh: Mesh, points: np.ndarray, *, tolerance_mm: float | None = None,
+                filled_triangles: np.ndarray | None = None) -> Mesh:
+    """Mark every vertex and triangle as measured or filled by its distance to measured points.
+
+    Parameters
+    ----------
+    mesh : Mesh
+    points : (M, 3) float
+        The measured points (the fused views), same frame as ``mesh``, mm.
+    tolerance_mm : float, optional
+        Default :func:`measured_tolerance_mm` of ``points``.
+    filled_triangles : (F,) bool, optional
+        Triangles known to be invented (made by a hole filler); default the
+        mesh's own ``triangle_filled``.
+
+    Returns
+    -------
+    Mesh
+        A copy with ``vertex_distance_mm`` (KD-tree distance to the nearest
+        point), ``vertex_filled`` (distance > tolerance) and
+        ``triangle_filled`` (made by a filler, or its centroid farther than
+        the tolerance: a filler's triangles span holes between measured
+        vertices).
+
+    Examples
+    --------
+    >>> v = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [5, 5, 0]], float)
+    >>> m = flag_filled(Mesh(v, np.array([[0, 1, 2], [1, 3, 2]])), v[:3], tolerance_mm=0.5)
+    >>> m.vertex_filled.tolist(), m.triangle_filled.tolist()
+    ([False, False, False, True], [False, True])
+    """
+    from scipy.spatial import cKDTree
+
+    p = np.asarray(points, dtype=np.float64)
+    if p.ndim != 2 or p.shape[1] != 3 or len(p) == 0:
+        raise ValueError(f"measured points must be (M, 3) mm with M > 0, got {p.shape}")
+    tol = measured_tolerance_mm(p) if tolerance_mm is None else float(tolerance_mm)
+    tree = cKDTree(p)
+    dv, _ = tree.query(mesh.vertices)
+    f = mesh.triangles
+    dc, _ = tree.query(mesh.vertices[f].mean(axis=1)) if len(f) else (np.zeros(0), None)
+    known = mesh.triangle_filled if filled_triangles is None else np.asarray(filled_triangles,
+                                                                             bool)
+    tri = dc > tol
+    if known is not None:
+        tri = tri | known
+    return Mesh(mesh.vertices, f, mesh.vertex_normals, mesh.vertex_colors, dv, dv > tol, tri)
+
+
+def filled_report(mesh: Mesh) -> dict:
+    """Filled area (mm^2) and share, and the vertex distance statistics of a flagged mesh.
+
+    Examples
+    --------
+    >>> v = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 1, 0]], float)
+    >>> m = Mesh(v, np.array([[0, 1, 2], [1, 3, 2]]), triangle_filled=[False, True],
+    ...          vertex_filled=[False] * 4, vertex_distance_mm=[0.0] * 4)
+    >>> r = filled_report(m); r["filled_area_mm2"], r["filled_share"]
+    (0.5, 0.5)
+    """
+    v, f = mesh.vertices, mesh.triangles
+    if mesh.triangle_filled is None or mesh.vertex_filled is None:
+        return {"filled_known": False}
+    area = 0.5 * np.linalg.norm(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]),
+                                axis=1)
+    total = float(area.sum())
+    filled = float(area[mesh.triangle_filled].sum())
+    d = mesh.vertex_distance_mm
+    return {"filled_known": True, "filled_area_mm2": filled,
+            "filled_share": filled / total if total > 0 else 0.0,
+            "filled_triangles": int(mesh.triangle_filled.sum()),
+            "filled_vertices": int(mesh.vertex_filled.sum()),
+            "max_distance_to_measured_mm": None if d is None or not len(d) else float(d.max())}
+
+
+def sample_surface(mesh: Mesh, n: int, *, rng: Any = 0) -> np.ndarray:
+    """``n`` points uniformly distributed over the mesh's area, (n, 3) mm.
+
+    A triangle is chosen with probability proportional to its area, then a
+    point uniform on it (``sqrt`` of the first barycentric draw).
+
+    Examples
+    --------
+    >>> v = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0]], float)
+    >>> p = sample_surface(Mesh(v, np.array([[0, 1, 2]])), 100)
+    >>> bool(np.all(p[:, :2].sum(axis=1) <= 1 + 1e-12)), p.shape
+    (True, (100, 3))
+    """
+    g = np.random.default_rng(rng)
+    v, f = mesh.vertices, mesh.triangles
+    if len(f) == 0:
+        raise ValueError("the mesh has no triangles to sample")
+    a, b, c = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
+    area = 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1)
+    if area.sum() <= 0:
+        raise ValueError("the mesh has zero area")
+    t = g.choice(len(f), size=int(n), p=area / area.sum())
+    r1, r2 = np.sqrt(g.random(int(n))), g.random(int(n))
+    return ((1 - r1)[:, None] * a[t] + (r1 * (1 - r2))[:, None] * b[t]
+            + (r1 * r2)[:, None] * c[t])
+
+
+def _stats(d: np.ndarray) -> dict:
+    a = np.abs(d)
+    return {"rms_mm": float(np.sqrt(np.mean(a**2))), "mean_mm": float(np.mean(d)),
+            "p50_mm": float(np.percentile(a, 50)), "p95_mm": float(np.percentile(a, 95)),
+            "p99_mm": float(np.percentile(a, 99)), "max_mm": float(a.max())}
+
+
+def surface_distance(mesh: Mesh, reference: Mesh, n: int = 100_000, *, rng: Any = 0,
+                     max_distance_mm: float | None = None,
+                     within_mm: float | None = None) -> dict:
+    """Mesh-versus-reference distances by area-uniform sampling, in both directions.
+
+    Parameters
+    ----------
+    mesh, reference : Mesh
+    n : int
+        Points sampled on each surface (:func:`sample_surface`).
+    rng : seed or Generator
+    max_distance_mm : float, optional
+        Samples farther than this from the other surface are left out of the
+        statistics (and counted), e.g. a closed bottom the reference lacks.
+    within_mm : float, optional
+        Also report the share of each surface's samples within this distance
+        of the other (``coverage``).
+
+    Returns
+    -------
+    dict
+        ``mesh_to_reference`` and ``reference_to_mesh``, each with
+        ``rms_mm``, ``mean_mm`` (signed), ``p50/p95/p99_mm``, ``max_mm``,
+        ``n_used``, ``n_excluded`` (and ``share_within`` with ``within_mm``);
+        ``rms_mm``: the RMS over both directions' used samples.
+
+    Notes
+    -----
+    Vertex-based figures weight every vertex equally, so a flat fan of few
+    vertices (a hole filler's) barely counts however large it is; sampling by
+    area weights each square millimetre equally. The reverse direction
+    catches what the mesh misses.
+
+    Examples
+    --------
+    >>> import open3d as o3d
+    >>> s = Mesh.from_open3d(o3d.geometry.TriangleMesh.create_sphere(10.0, 40))
+    >>> big = Mesh(s.vertices * 1.01, s.triangles)
+    >>> r = surface_distance(big, s, 2000)
+    >>> bool(abs(r["mesh_to_reference"]["mean_mm"] - 0.1) < 0.01)
+    True
+    """
+    out = {}
+    pools = []
+    for name, a, b in (("mesh_to_reference", mesh, reference),
+                       ("reference_to_mesh", reference, mesh)):
+        pts = sample_surface(a, n, rng=rng)
+        d = compare_meshes(pts, b)["distances_mm"]
+        use = np.ones(len(d), bool) if max_distance_mm is None else np.abs(d) <= max_distance_mm
+        if not use.any():
+            raise ValueError(f"no sample of {name.split('_to_')[0]} lies within "
+                             f"{max_distance_mm} mm of the other surface")
+        st = _stats(d[use])
+        st.update(n_used=int(use.sum()), n_excluded=int((~use).sum()))
+        if within_mm is not None:
+            st["share_within"] = float(np.mean(np.abs(d) <= within_mm))
+        out[name] = st
+        pools.append(d[use])
+    out["rms_mm"] = float(np.sqrt(np.mean(np.concatenate(pools) ** 2)))
+    return out
+
+
+def _repair_non_manifold(v: np.ndarray, f: np.ndarray, filled: np.ndarray,
+                         max_edges: int) -> tuple[np.ndarray, np.ndarray, list[dict] | None]:
+    """Remove the triangles on edges shared by more than two, then fill the holes left.
+
+    The third value is None when nothing needed repair, else the loops left open."""
+    left: list[dict] | None = None
+    for _ in range(3):
+        mf = _merged_faces(v, f)
+        e = np.sort(np.concatenate([mf[:, [0, 1]], mf[:, [1, 2]], mf[:, [2, 0]]]), axis=1)
+        _, inv, cnt = np.unique(e, axis=0, return_inverse=True, return_counts=True)
+        bad = (cnt[inv.ravel()] > 2).reshape(3, -1).T.any(axis=1)
+        if not bad.any():
+            break
+        f, filled = f[~bad], filled[~bad]
+        f, new, left = fill_holes(v, f, max_edges=max_edges)
+        filled = np.concatenate([filled, np.ones(int(new.sum()), bool)])
+    return f, filled, left
+
+
 def poisson_mesh(points: np.ndarray, normals: np.ndarray, colors: np.ndarray | None = None, *,
                  depth: int = 9, density_quantile: float = 0.0, scale: float = 1.1,
                  voxel_mm: float | None = None, fill_holes: bool = True,
-                 n_threads: int = -1) -> tuple[Mesh, np.ndarray]:
+                 max_hole_edges: int = 1000, n_threads: int = -1,
+                 return_report: bool = False) -> Any:
     """Screened Poisson surface reconstruction with optional density trimming.
 
     Parameters
@@ -237,8 +785,11 @@ def poisson_mesh(points: np.ndarray, normals: np.ndarray, colors: np.ndarray | N
         invents far from any sample (0: keep all).
     fill_holes : bool
         Close the holes left by trimming (and where the implicit surface met
-        the octree's bounding cube) with fan triangulations, so the result is
-        watertight.
+        the octree's bounding cube) by minimum-area triangulations
+        (:func:`fill_holes`), so the result is watertight; those triangles are
+        flagged filled.
+    max_hole_edges : int
+        Holes with more boundary edges stay open (and are reported).
     scale : float
         Bounding-cube enlargement of the octree.
     voxel_mm : float, optional
@@ -246,12 +797,21 @@ def poisson_mesh(points: np.ndarray, normals: np.ndarray, colors: np.ndarray | N
         where views overlap).
     n_threads : int
         Threads (-1: all).
+    return_report : bool
+        Also return a report: ``holes_filled``, ``open_holes`` (those left
+        open: edges, perimeter, reason), ``inner_shells_removed``,
+        ``non_manifold_repaired`` and ``tolerance_mm`` of the flags.
 
     Returns
     -------
     mesh : Mesh
+        With the measured/filled flags (:func:`flag_filled` against the input
+        points): filler triangles and surface farther than the tolerance from
+        every point are filled. Inside-out and enclosed shells removed.
     densities : (V,) float64
         Per-vertex density of the kept vertices.
+    report : dict
+        Only with ``return_report=True``.
 
     Raises
     ------
@@ -309,14 +869,37 @@ def poisson_mesh(points: np.ndarray, normals: np.ndarray, colors: np.ndarray | N
         m.remove_vertices_by_mask(drop)
         dens = dens[~drop]
     m.remove_degenerate_triangles()
-    if fill_holes:
-        v, f = fill_holes_fan(np.asarray(m.vertices), np.asarray(m.triangles))
-        added = len(v) - len(m.vertices)
-        m = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(v),
-                                      o3d.utility.Vector3iVector(f.astype(np.int32)))
-        dens = np.concatenate([dens, np.full(added, np.nan)])
-    m.compute_vertex_normals()
-    return Mesh.from_open3d(m), dens
+    # remove_degenerate_triangles keeps the vertices, so ``dens`` still lines up
+    v = np.asarray(m.vertices).copy()
+    f = np.asarray(m.triangles).astype(np.int64)
+    filled = np.zeros(len(f), bool)
+    left: list[dict] = []
+    if fill_holes and len(f):
+        f, filled, left = _fill_holes_dp(v, f, max_edges=max_hole_edges)
+    f, filled, again = _repair_non_manifold(v, f, filled, max_hole_edges)
+    repaired = again is not None
+    left = again if repaired else left
+    n_filled = int(filled.sum())
+    mesh = Mesh(v, f, triangle_filled=filled)
+    keep, removed = _inner_shell_mask(mesh)
+    if not keep.all():
+        used = np.unique(f[keep])
+        mesh, dens = _subset(mesh, keep), dens[used]
+    else:
+        used = np.unique(f)
+        if len(used) < len(v):
+            mesh, dens = _subset(mesh, np.ones(len(f), bool)), dens[used]
+    mesh.vertex_normals = _vertex_normals(mesh)
+    if m.has_vertex_colors():  # the filler adds no vertex, so every vertex has Poisson's colour
+        mesh.vertex_colors = np.asarray(m.vertex_colors)[used]
+    cell = float(scale) * float(np.max(p.max(axis=0) - p.min(axis=0))) / 2 ** int(depth)
+    tol = measured_tolerance_mm(p, cell)
+    mesh = flag_filled(mesh, p, tolerance_mm=tol)
+    if not return_report:
+        return mesh, dens
+    report = {"holes_filled": n_filled, "open_holes": left, "inner_shells_removed": removed,
+              "non_manifold_repaired": repaired, "tolerance_mm": tol, "cell_mm": cell}
+    return mesh, dens, report
 
 
 def smooth_mesh(mesh: Mesh, iterations: int = 5, *, lam: float = 0.5, mu: float = -0.53) -> Mesh:
@@ -369,6 +952,9 @@ def smooth_mesh(mesh: Mesh, iterations: int = 5, *, lam: float = 0.5, mu: float 
     m.compute_vertex_normals()
     out = Mesh.from_open3d(m)
     out.vertex_colors = mesh.vertex_colors
+    # same connectivity; a vertex moves by a fraction of an edge, so its flag stands
+    out.vertex_distance_mm, out.vertex_filled = mesh.vertex_distance_mm, mesh.vertex_filled
+    out.triangle_filled = mesh.triangle_filled
     return out
 
 
@@ -415,7 +1001,62 @@ def decimate_mesh(mesh: Mesh, target_triangles: int) -> Mesh:
     m = mesh.to_open3d().simplify_quadric_decimation(int(target_triangles))
     m.remove_unreferenced_vertices()
     m.compute_vertex_normals()
-    return Mesh.from_open3d(m)
+    out = Mesh.from_open3d(m)
+    if mesh.has_fill_flags:
+        from scipy.spatial import cKDTree
+
+        # collapses keep vertices near the surface they replace: each new vertex and
+        # triangle takes the flag of the nearest old one (centroid to centroid)
+        _, jv = cKDTree(mesh.vertices).query(out.vertices)
+        old_c = mesh.vertices[mesh.triangles].mean(axis=1)
+        _, jt = cKDTree(old_c).query(out.vertices[out.triangles].mean(axis=1))
+        out.vertex_filled = mesh.vertex_filled[jv]
+        if mesh.vertex_distance_mm is not None:
+            out.vertex_distance_mm = mesh.vertex_distance_mm[jv]
+        out.triangle_filled = mesh.triangle_filled[jt]
+    return out
+
+
+def decimate_components(mesh: Mesh, target_triangles: int) -> Mesh:
+    """Decimate each connected component to its share of ``target_triangles``.
+
+    A component keeps ``target * F_c / F`` triangles but at least
+    ``min(F_c, 20)``, so a small part (a separate shell, a loose piece) is
+    never collapsed away by a global budget.
+
+    Examples
+    --------
+    >>> import open3d as o3d
+    >>> a = Mesh.from_open3d(o3d.geometry.TriangleMesh.create_sphere(10.0, 20))
+    >>> two = Mesh(np.vstack([a.vertices, a.vertices + 50]),
+    ...            np.vstack([a.triangles, a.triangles + len(a.vertices)]))
+    >>> out = decimate_components(two, 200)
+    >>> mesh_properties(out)["components"], len(out.triangles) <= 200
+    (2, True)
+    """
+    if int(target_triangles) < 4:
+        raise ValueError(f"target_triangles must be >= 4, got {target_triangles}")
+    f = mesh.triangles
+    if len(f) <= target_triangles:
+        return mesh
+    comp = mesh_components(f, len(mesh.vertices))
+    n = int(comp.max()) + 1
+    if n == 1:
+        return decimate_mesh(mesh, int(target_triangles))
+    counts = np.bincount(comp, minlength=n)
+    budget = np.maximum(np.floor(target_triangles * counts / len(f)).astype(int),
+                        np.minimum(counts, 20))
+    parts = [decimate_mesh(_subset(mesh, comp == c), int(max(4, budget[c]))) for c in range(n)]
+    offs = np.cumsum([0] + [len(q.vertices) for q in parts[:-1]])
+
+    def cat(attr: str) -> np.ndarray | None:
+        vals = [getattr(q, attr) for q in parts]
+        return None if any(x is None for x in vals) else np.concatenate(vals)
+
+    return Mesh(np.concatenate([q.vertices for q in parts]),
+                np.concatenate([q.triangles + o for q, o in zip(parts, offs, strict=True)]),
+                cat("vertex_normals"), cat("vertex_colors"), cat("vertex_distance_mm"),
+                cat("vertex_filled"), cat("triangle_filled"))
 
 
 def mesh_properties(mesh: Mesh) -> dict:
@@ -424,13 +1065,14 @@ def mesh_properties(mesh: Mesh) -> dict:
     Returns
     -------
     dict
-        ``vertices``, ``triangles``, ``watertight`` (edge-manifold, every edge
-        shared by exactly two triangles), ``closed`` (no boundary: every
+        ``vertices``, ``triangles``, ``watertight`` (every edge shared by
+        exactly two triangles once coincident vertices are merged at 1e-8 mm,
+        as trimesh's ``is_watertight`` after ``process=True``), ``closed`` (no boundary: every
         directed edge has its reverse; true also where two sheets pinch along
         an edge, which Poisson's marching cubes occasionally makes),
         ``non_manifold_edges``, ``area_mm2``, ``volume_mm3`` (signed
         divergence-theorem volume, meaningful when watertight; positive for
-        outward triangles).
+        outward triangles), ``components`` (connected by shared vertices).
 
     Notes
     -----
@@ -448,7 +1090,8 @@ def mesh_properties(mesh: Mesh) -> dict:
     a, b, c = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
     area = 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1).sum()
     vol = np.einsum("ij,ij->i", np.cross(a, b), c).sum() / 6.0
-    edges = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1)
+    mf = _merged_faces(v, f)
+    edges = np.sort(np.concatenate([mf[:, [0, 1]], mf[:, [1, 2]], mf[:, [2, 0]]]), axis=1)
     _, counts = np.unique(edges, axis=0, return_counts=True)
     watertight = bool(len(f) > 0 and np.all(counts == 2))
     directed = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
@@ -458,7 +1101,8 @@ def mesh_properties(mesh: Mesh) -> dict:
     closed = bool(len(f) > 0 and np.array_equal(fwd, rev))
     return {"vertices": int(len(v)), "triangles": int(len(f)), "watertight": watertight,
             "closed": closed, "non_manifold_edges": int(np.sum(counts > 2)),
-            "area_mm2": float(area), "volume_mm3": float(vol)}
+            "area_mm2": float(area), "volume_mm3": float(vol),
+            "components": int(mesh_components(f, len(v)).max()) + 1 if len(f) else 0}
 
 
 def compare_meshes(vertices: np.ndarray, reference: Mesh, *, max_distance_mm: float | None = None

@@ -15,6 +15,7 @@ from fringescan.processing.meshing import (
     decimate_mesh,
     mesh_properties,
     poisson_mesh,
+    sample_surface,
     smooth_mesh,
     stretch_colours,
 )
@@ -37,10 +38,15 @@ def test_poisson_sphere_against_analytic(sphere):
     lies within a small fraction of a cell, and 4000 triangles of a 25 mm sphere have a sagitta
     of r * (1 - cos(edge / 2r)) ~ 0.02 mm: 0.1 mm RMS bounds both."""
     props = mesh_properties(sphere)
-    r = np.linalg.norm(sphere.vertices, axis=1)
+    # area-uniform samples, not vertices: facet interiors count by their area (issue 12)
+    r = np.linalg.norm(sample_surface(sphere, 20000, rng=0), axis=1)
     assert props["watertight"]
     assert props["triangles"] <= 4000
     assert np.sqrt(np.mean((r - RADIUS) ** 2)) < 0.1
+    # the reverse direction: the true sphere's points to the mesh
+    g = np.random.default_rng(1).normal(size=(20000, 3))
+    back = compare_meshes(RADIUS * g / np.linalg.norm(g, axis=1, keepdims=True), sphere)
+    assert back["rms_mm"] < 0.1
     # volume of the inscribed polyhedron: within 1 % of 4/3 pi r^3 (sagitta/r = 0.1 %, x3)
     assert props["volume_mm3"] == pytest.approx(4 / 3 * np.pi * RADIUS**3, rel=0.01)
 
