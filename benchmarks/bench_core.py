@@ -163,6 +163,135 @@ def main() -> None:
     print(f"{'operation'.ljust(width)}  {'median ms':>9}  {'best ms':>8}  notes")
     for name, ms, note in rows:
         print(f"{name.ljust(width)}  {ms:9.1f}  {ms.best:8.1f}  {note}")
+    print()
+    kernels_at_the_floor(rng, u_p, args.repeat)
+
+
+def copy_floor(nbytes: int, repeat: int) -> Timing:
+    """Time ``np.copyto`` needs to move ``nbytes`` (half read, half written), in ms.
+
+    A kernel that reads R and writes W bytes cannot beat the memory system's copy
+    of (R + W) / 2 bytes: that is its floor. Measured with the kernel, in the same
+    run, because this shared machine's bandwidth drifts.
+    """
+    n = max(1, nbytes // 16)
+    src, dst = np.ones(n), np.empty(n)
+    return timeit(lambda: np.copyto(dst, src), repeat)
+
+
+def kernels_at_the_floor(rng: np.random.Generator, u_p: np.ndarray, repeat: int) -> None:
+    """Each kernel of a view beside its floor and its peer, with its accuracy."""
+    import cv2
+
+    from fringescan.processing.camera import PinholeModel, look_at
+    from fringescan.processing.geometry import (
+        discontinuity_mask,
+        organized_normals,
+        triangulate,
+    )
+    from fringescan.processing.phase import (
+        phase_fit_residual,
+        phase_from_equal_steps,
+        phase_from_shifts,
+        validity_mask,
+    )
+    from fringescan.processing.unwrap import unwrap_temporal
+
+    px = H * W
+    f8 = 8 * px
+    rows = []  # (name, kernel Timing, floor ms, floor how, peer name, peer Timing, accuracy)
+
+    def wrap_err(a, b):
+        return float(np.nanmax(np.abs(np.angle(np.exp(1j * (a - b))))))
+
+    for n in (4, 16):
+        stack = fringes(u_p, 32, n, rng) * 16383.0  # counts of a 14-bit camera, float64
+        alpha = 2 * np.pi * np.arange(n) / n
+        ref = np.arctan2(-np.tensordot(np.sin(alpha), stack, 1),
+                         np.tensordot(np.cos(alpha), stack, 1))
+        err = wrap_err(phase_from_equal_steps(stack).wrapped_phase, ref)
+        t = timeit(lambda s=stack: phase_from_equal_steps(s), repeat)
+        rows.append((f"{n}-step phase + modulation + background", t,
+                     copy_floor((n + 3) * f8, repeat), f"read {n} maps, write 3",
+                     "np.arctan2 alone", timeit(lambda a=ref: np.arctan2(a, a), repeat),
+                     f"{err:.1e} rad"))
+        res = phase_from_equal_steps(stack)
+        rows.append((f"{n}-step fit residual (quality figure)",
+                     timeit(lambda s=stack, r=res, a=alpha: phase_fit_residual(s, r, a), repeat),
+                     copy_floor((n + 4) * f8, repeat), f"read {n} + 3 maps, write 1",
+                     "", None, ""))
+        if n == 16:
+            sat = 16383.0
+            rows.append(("16-step validity mask (modulation, saturation)",
+                         timeit(lambda s=stack, r=res, m=sat: validity_mask(
+                             s, r.modulation, min_modulation=300.0, saturation_level=m),
+                             repeat),
+                         copy_floor((n + 1) * f8 + px, repeat), "read 16 + 1 maps, write bool",
+                         "", None, ""))
+    shifts = np.array([0.0, 1.4, 3.3, 4.6])
+    ls = 8000 + 5000 * np.cos(2 * np.pi * u_p[None] / 32 + shifts[:, None, None])
+    rows.append(("4-step least squares, unequal shifts", timeit(
+        lambda: phase_from_shifts(ls, shifts), repeat), copy_floor(7 * f8, repeat),
+        "read 4 maps, write 3", "", None,
+        f"{wrap_err(phase_from_shifts(ls, shifts).wrapped_phase, 2 * np.pi * u_p / 32):.1e} rad"))
+    s32 = (ls[1] - ls[0]).astype(np.float32)
+    c32 = (ls[2] - ls[0]).astype(np.float32)
+    cv_err = float(np.abs(np.angle(np.exp(1j * (cv2.phase(c32, s32).astype(np.float64)
+                                                 - np.arctan2(s32.astype(np.float64),
+                                                              c32.astype(np.float64)))))).max())
+    rows.append(("  peer: cv2.phase alone, float32 in and out", timeit(
+        lambda: cv2.phase(c32, s32), repeat), copy_floor(3 * 4 * px, repeat),
+        "read 2, write 1 float32", "", None, f"{cv_err:.1e} rad"))
+
+    periods = (2048, 512, 256, 128, 64, 32, 16, 8, 4)
+    wrapped = [np.angle(np.exp(2j * np.pi * u_p / p)) for p in periods]
+    rows.append(("temporal unwrapping, 9 maps", timeit(
+        lambda: unwrap_temporal(wrapped, periods, extent_px=1920), repeat),
+        copy_floor(9 * f8 + px + f8 + 4 * px + px, repeat), "read 9 maps + mask, write 3",
+        "", None, ""))
+
+    cam = PinholeModel.from_fov((W, H), fx=2835.0)
+    cam.dist = np.array([-0.05, 0.01, 1e-4, -2e-4, 0.0])
+    r_, t_ = look_at(np.array([600.0, 0, 0]), np.array([0, 0, 1100.0]))
+    prj = PinholeModel.from_fov((1920, 1080), fx=3400.0, R=r_, t=t_)
+    d = cam.rays(cam.pixel_grid())
+    wall = d * (1100.0 / d[..., 2:])
+    coord = prj.project(wall)[..., 0]
+    tri = triangulate(cam, prj, coord)
+    err_mm = float(np.nanmax(np.abs(tri.points - wall)))
+    rows.append(("triangulation (ray / projector plane)", timeit(
+        lambda: triangulate(cam, prj, coord), repeat),
+        copy_floor(f8 + 3 * f8 + 3 * f8 + px, repeat), "read coord + rays, write xyz + valid",
+        "", None, f"{err_mm:.1e} mm"))
+    pts = tri.points
+    rows.append(("normals (organised central differences)", timeit(
+        lambda: organized_normals(pts), repeat), copy_floor(6 * f8, repeat),
+        "read xyz, write xyz", "Open3D KNN-30 normals", _open3d_normals(pts), ""))
+    rows.append(("cleaning (jump filter + grazing, with normals)", timeit(
+        lambda: discontinuity_mask(pts), repeat),
+        copy_floor(3 * f8 * 3 + 2 * f8 + 3 * f8 + px, repeat),
+        "3 reads of xyz, 2 distance maps, normals, bool", "", None, ""))
+
+    print("kernels at 1280 x 1024 beside their floor (np.copyto of the bytes they must move, "
+          "measured in the same run) and a peer")
+    width = max(len(r[0]) for r in rows)
+    print(f"{'kernel'.ljust(width)}  {'best ms':>8}  {'floor ms':>8}  {'x floor':>7}  "
+          f"accuracy vs float64 numpy  | floor = ... | peer: best ms")
+    for name, t, floor, how, peer, tpeer, acc in rows:
+        peer_txt = f"{peer}: {tpeer.best:.1f} ms ({tpeer.best / t.best:.1f}x ours)" if tpeer else ""
+        print(f"{name.ljust(width)}  {t.best:8.1f}  {floor.best:8.1f}  "
+              f"{t.best / floor.best:7.2f}  {acc:<26} | {how} | {peer_txt}")
+
+
+def _open3d_normals(points: np.ndarray) -> Timing | None:
+    """Open3D's KD-tree normals of the same cloud (one run: it takes seconds)."""
+    try:
+        import open3d as o3d
+    except ImportError:
+        return None
+    ok = np.all(np.isfinite(points), axis=-1)
+    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points[ok]))
+    return timeit(lambda: pc.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(30)), 1)
 
 
 if __name__ == "__main__":

@@ -74,3 +74,302 @@ def temporal_unwrap_kernel(maps, mask, ratios, d_cycles, inv_thr, cut_cycles,
             else:
                 out_ambiguous[r, col] = res[col] > 1.0
                 out_order[r, col] = np.int32(k[col])
+
+
+# --------------------------------------------------------------------------- atan2
+def _atan_coefficients(degree: int = 10) -> tuple:
+    """Coefficients of ``atan(x) / x`` as a polynomial in ``t = x^2`` on ``|x| <= tan(pi/8)``.
+
+    Chebyshev interpolation (converted to the power basis, evaluated by Horner):
+    ``atan`` is analytic except at ``x = +-i`` (``t = -1``), 12 half-widths from
+    the interval, so the series converges by a factor of about 25 a degree; at
+    degree 10 the largest error of ``x P(x^2)`` against ``np.arctan`` is 7e-16
+    rad (double rounding), measured on 200001 points.
+    """
+    from numpy.polynomial import Chebyshev, Polynomial
+
+    t_max = float(np.tan(np.pi / 8.0)) ** 2
+
+    def f(t):
+        x = np.sqrt(t)
+        out = np.ones_like(t)
+        nz = x > 0
+        out[nz] = np.arctan(x[nz]) / x[nz]
+        return out
+
+    cheb = Chebyshev.interpolate(f, degree, domain=[0.0, t_max])
+    return tuple(float(c) for c in cheb.convert(kind=Polynomial, domain=[-1, 1],
+                                                window=[-1, 1]).coef)
+
+
+_ATAN_C = _atan_coefficients()
+_TAN_PI_8 = float(np.tan(np.pi / 8.0))
+_PI = float(np.pi)
+_PI_2 = float(np.pi / 2.0)
+_PI_4 = float(np.pi / 4.0)
+(_C0, _C1, _C2, _C3, _C4, _C5, _C6, _C7, _C8, _C9, _C10) = _ATAN_C
+
+
+@njit(inline="always", cache=True)
+def atan2_poly(y, x):  # pragma: no cover - compiled
+    """``atan2(y, x)`` in (-pi, pi] without a libm call (branch-free selects, vectorisable).
+
+    Octant reduction to ``r = min/max`` in [0, 1], then ``atan(r) = pi/4 +
+    atan((r - 1) / (r + 1))`` above ``tan(pi/8)``, then the polynomial of
+    :func:`_atan_coefficients`. Largest error against ``np.arctan2`` about
+    1e-15 rad (``tests/test_kernels.py``). NaN in, NaN out; ``(0, 0)`` gives 0,
+    ``(+0, x < 0)`` gives pi, so callers map -0 to +0 first for the (-pi, pi] range.
+    """
+    ax = abs(x)
+    ay = abs(y)
+    mx = max(ax, ay)
+    mn = min(ax, ay)
+    r = mn / mx if mx > 0.0 else 0.0 * mn
+    big = r > _TAN_PI_8
+    z = (r - 1.0) / (r + 1.0) if big else r
+    t = z * z
+    p = _C10
+    p = p * t + _C9
+    p = p * t + _C8
+    p = p * t + _C7
+    p = p * t + _C6
+    p = p * t + _C5
+    p = p * t + _C4
+    p = p * t + _C3
+    p = p * t + _C2
+    p = p * t + _C1
+    p = p * t + _C0
+    a = z * p + (_PI_4 if big else 0.0)
+    a = _PI_2 - a if ay > ax else a
+    a = _PI - a if x < 0.0 else a
+    a = -a if y < 0.0 else a
+    s = ax + ay  # NaN exactly when an input is NaN: min/max alone may drop it
+    return a if s >= 0.0 else s
+
+
+@njit(parallel=True, cache=True)
+def phase_kernel(stack, weights, out_phase, out_mod, out_bg):  # pragma: no cover - compiled
+    """N-step phase in one pass over the stack, see :func:`fringescan.processing.phase`.
+
+    ``stack`` (n, H, W) any real dtype; ``weights`` (3, n) float64 giving
+    ``(b sin Omega, b cos Omega, a)``; writes ``Omega`` (``atan2_poly``, -0
+    mapped to +0), ``b = hypot`` and ``a`` into the (H, W) float64 outputs.
+    Rows in parallel; per row the n frames are streamed once into three
+    accumulators, so each input byte is read once.
+    """
+    n, H, W = stack.shape
+    for r in prange(H):
+        s = np.zeros(W)
+        c = np.zeros(W)
+        a = np.zeros(W)
+        for k in range(n):
+            w0 = weights[0, k]
+            w1 = weights[1, k]
+            w2 = weights[2, k]
+            row = stack[k, r]
+            for col in range(W):
+                v = np.float64(row[col])
+                s[col] += w0 * v
+                c[col] += w1 * v
+                a[col] += w2 * v
+        for col in range(W):
+            sv = s[col] + 0.0
+            cv = c[col]
+            out_phase[r, col] = atan2_poly(sv, cv)
+            out_mod[r, col] = np.sqrt(sv * sv + cv * cv)
+            out_bg[r, col] = a[col]
+
+
+@njit(parallel=True, cache=True)
+def residual_kernel(stack, cos_a, sin_a, phase, mod, bg, out):  # pragma: no cover - compiled
+    """``out = sum_k (I_k - a - b cos(phi + alpha_k))^2`` in one pass over the stack.
+
+    ``b cos(phi + alpha_k) = (b cos phi) cos alpha_k - (b sin phi) sin alpha_k``:
+    one cosine and one sine per pixel, two multiply-adds per frame. ``stack``
+    (n, H, W) any real dtype; ``phase``, ``mod``, ``bg`` (H, W) float64.
+    """
+    n, H, W = stack.shape
+    for r in prange(H):
+        bc = np.empty(W)
+        bs = np.empty(W)
+        acc = np.zeros(W)
+        for col in range(W):
+            b = mod[r, col]
+            bc[col] = b * np.cos(phase[r, col])
+            bs[col] = b * np.sin(phase[r, col])
+        for k in range(n):
+            ck = cos_a[k]
+            sk = sin_a[k]
+            row = stack[k, r]
+            for col in range(W):
+                e = np.float64(row[col]) - bg[r, col] - bc[col] * ck + bs[col] * sk
+                acc[col] += e * e
+        for col in range(W):
+            out[r, col] = acc[col]
+
+
+@njit(parallel=True, cache=True)
+def clip_flags_kernel(stack, high, low, use_high, use_low, out):  # pragma: no cover - compiled
+    """``out[r, c]`` True where any frame is ``>= high`` (if ``use_high``) or ``<= low``.
+
+    One read of the stack and no (n, H, W) boolean temporary (``(stack >=
+    high).any(axis=0)`` writes and re-reads one).
+    """
+    n, H, W = stack.shape
+    for r in prange(H):
+        for col in range(W):
+            out[r, col] = False
+        for k in range(n):
+            row = stack[k, r]
+            for col in range(W):
+                v = row[col]
+                if (use_high and v >= high) or (use_low and v <= low):
+                    out[r, col] = True
+
+
+# --------------------------------------------------------------------------- organised clouds
+@njit(parallel=True, cache=True)
+def normals_kernel(p, out):  # pragma: no cover - compiled
+    """Central-difference normals of an organised cloud, see ``geometry.organized_normals``.
+
+    ``p`` (H, W, 3) float64, ``out`` (H, W, 3) float64 (every entry written): the
+    interior gets ``(X[v,u+1]-X[v,u-1]) x (X[v+1,u]-X[v-1,u])`` normalised and
+    turned towards the origin, NaN where it is degenerate or not finite.
+    """
+    H, W, _ = p.shape
+    for v in prange(H):
+        for u in range(W):
+            out[v, u, 0] = np.nan
+            out[v, u, 1] = np.nan
+            out[v, u, 2] = np.nan
+            if v == 0 or u == 0 or v == H - 1 or u == W - 1:
+                continue
+            ax = p[v, u + 1, 0] - p[v, u - 1, 0]
+            ay = p[v, u + 1, 1] - p[v, u - 1, 1]
+            az = p[v, u + 1, 2] - p[v, u - 1, 2]
+            bx = p[v + 1, u, 0] - p[v - 1, u, 0]
+            by = p[v + 1, u, 1] - p[v - 1, u, 1]
+            bz = p[v + 1, u, 2] - p[v - 1, u, 2]
+            cx = ay * bz - az * by
+            cy = az * bx - ax * bz
+            cz = ax * by - ay * bx
+            nn = np.sqrt(cx * cx + cy * cy + cz * cz)
+            if not nn > 0.0 or not np.isfinite(nn):
+                continue  # stays NaN: degenerate or a missing neighbour
+            cx /= nn
+            cy /= nn
+            cz /= nn
+            # towards the camera centre: n . (0 - X) >= 0 (a NaN centre is left as is)
+            if -(cx * p[v, u, 0] + cy * p[v, u, 1] + cz * p[v, u, 2]) < 0.0:
+                cx = -cx
+                cy = -cy
+                cz = -cz
+            out[v, u, 0] = cx
+            out[v, u, 1] = cy
+            out[v, u, 2] = cz
+
+
+@njit(parallel=True, cache=True)
+def neighbour_distances_kernel(p, dh, dv):  # pragma: no cover - compiled
+    """4-neighbour distances: ``dh`` (H, W-1) along rows, ``dv`` (H-1, W); NaN if one is missing."""
+    H, W, _ = p.shape
+    for v in prange(H):
+        for u in range(W):
+            if u + 1 < W:
+                x = p[v, u + 1, 0] - p[v, u, 0]
+                y = p[v, u + 1, 1] - p[v, u, 1]
+                z = p[v, u + 1, 2] - p[v, u, 2]
+                dh[v, u] = np.sqrt(x * x + y * y + z * z)
+            if v + 1 < H:
+                x = p[v + 1, u, 0] - p[v, u, 0]
+                y = p[v + 1, u, 1] - p[v, u, 1]
+                z = p[v + 1, u, 2] - p[v, u, 2]
+                dv[v, u] = np.sqrt(x * x + y * y + z * z)
+
+
+@njit(parallel=True, cache=True)
+def clean_kernel(p, dh, dv, max_jump, cos_max, keep, normals):  # pragma: no cover - compiled
+    """Jump and grazing test of ``geometry.discontinuity_mask`` from the precomputed parts.
+
+    ``keep[v, u]`` is True where the point is finite, no 4-neighbour distance
+    exceeds ``max_jump`` (NaN distances are no jump) and the angle between the
+    ``normals`` (NaN: not judged) and the ray to the camera is at most the one
+    whose cosine is ``cos_max``.
+    """
+    H, W, _ = p.shape
+    for v in prange(H):
+        for u in range(W):
+            x = p[v, u, 0]
+            y = p[v, u, 1]
+            z = p[v, u, 2]
+            ok = np.isfinite(x) and np.isfinite(y) and np.isfinite(z)
+            if ok and u > 0 and dh[v, u - 1] > max_jump:
+                ok = False
+            if ok and u + 1 < W and dh[v, u] > max_jump:
+                ok = False
+            if ok and v > 0 and dv[v - 1, u] > max_jump:
+                ok = False
+            if ok and v + 1 < H and dv[v, u] > max_jump:
+                ok = False
+            if ok:
+                nx = normals[v, u, 0]
+                ny = normals[v, u, 1]
+                nz = normals[v, u, 2]
+                dist = np.sqrt(x * x + y * y + z * z)
+                cos_a = -(nx * x + ny * y + nz * z) / dist
+                if cos_a < cos_max:  # NaN (no normal, or the origin itself) is not grazing
+                    ok = False
+            keep[v, u] = ok
+
+
+# --------------------------------------------------------------------------- triangulation
+@njit(parallel=True, cache=True)
+def ray_plane_kernel(rays, coord, o_w, o_p, R, plane, k, parallel_cos,
+                     out, valid):  # pragma: no cover - compiled
+    """Camera ray / projector plane intersection per pixel, see ``geometry.triangulate``.
+
+    ``rays`` (M, 3) unit world directions, ``coord`` (M,) projector coordinate
+    (NaN: skipped), ``o_w`` the camera centre, ``o_p = R o_w + t``, ``R`` (3, 3)
+    world -> projector; ``plane = (fx, skew, cx, fy, cy)``; ``k`` 0 for a
+    column (normal ``(fx, skew, cx - u)``), 1 for a row (``(0, fy, cy - v)``).
+    ``out`` (M, 3) gets ``o_w + s d`` and ``valid`` (M,) True where ``s > 0``,
+    the ray is not parallel to the plane and the point lies in front of the
+    projector; elsewhere NaN and False.
+    """
+    m = coord.shape[0]
+    for i in prange(m):
+        out[i, 0] = np.nan
+        out[i, 1] = np.nan
+        out[i, 2] = np.nan
+        valid[i] = False
+        c = coord[i]
+        if not np.isfinite(c):
+            continue
+        dx = rays[i, 0]
+        dy = rays[i, 1]
+        dz = rays[i, 2]
+        px = R[0, 0] * dx + R[0, 1] * dy + R[0, 2] * dz
+        py = R[1, 0] * dx + R[1, 1] * dy + R[1, 2] * dz
+        pz = R[2, 0] * dx + R[2, 1] * dy + R[2, 2] * dz
+        if k == 0:
+            nx = plane[0]
+            ny = plane[1]
+            nz = plane[2] - c
+        else:
+            nx = 0.0
+            ny = plane[3]
+            nz = plane[4] - c
+        denom = nx * px + ny * py + nz * pz
+        num = nx * o_p[0] + ny * o_p[1] + nz * o_p[2]
+        n_norm = np.sqrt(nx * nx + ny * ny + nz * nz)
+        if not abs(denom) > parallel_cos * n_norm:
+            continue
+        s = -num / denom
+        if not (np.isfinite(s) and s > 0.0):
+            continue
+        if not o_p[2] + s * pz > 0.0:  # the plane's half behind the projector is never lit
+            continue
+        out[i, 0] = o_w[0] + s * dx
+        out[i, 1] = o_w[1] + s * dy
+        out[i, 2] = o_w[2] + s * dz
+        valid[i] = True

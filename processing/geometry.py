@@ -138,6 +138,25 @@ def _undistort_from(model: PinholeModel, target: np.ndarray, x0: np.ndarray,
     return x
 
 
+_RAY_CACHE: dict[bytes, np.ndarray] = {}
+_RAY_CACHE_SIZE = 2  # a camera and its reference view; 31 MB each at 1.3 MP
+
+
+def _pixel_rays(camera: PinholeModel) -> np.ndarray:
+    """Read-only ``(H*W, 3)`` world rays of every pixel centre, cached per camera model."""
+    key = b"".join(np.ascontiguousarray(a, dtype=np.float64).tobytes()
+                   for a in (camera.K, camera.dist, camera.R, camera.t,
+                             np.asarray(camera.size, dtype=np.float64)))
+    rays = _RAY_CACHE.get(key)
+    if rays is None:
+        rays = np.ascontiguousarray(camera.rays(camera.pixel_grid()).reshape(-1, 3))
+        rays.setflags(write=False)  # shared between calls: nobody may change it
+        while len(_RAY_CACHE) >= _RAY_CACHE_SIZE:
+            _RAY_CACHE.pop(next(iter(_RAY_CACHE)))
+        _RAY_CACHE[key] = rays
+    return rays
+
+
 def _triangulate_flat(camera: PinholeModel, projector: PinholeModel, uv: np.ndarray,
                       coord: np.ndarray, k: int, iterations: int) -> np.ndarray:
     """Core of :func:`triangulate`: ``uv`` (N, 2) camera pixels, ``coord`` (N,)."""
@@ -272,8 +291,26 @@ def triangulate(camera: PinholeModel, projector: PinholeModel, projector_coord: 
         if m.shape != shape:
             raise ValueError(f"mask must have shape {shape}, got {m.shape}")
         coord = np.where(m.astype(bool).ravel(), coord, np.nan)
-    uv = camera.pixel_grid().reshape(-1, 2)
-    pts = _triangulate_flat(camera, projector, uv, coord, k, iterations)
+    if np.any(projector.dist):
+        uv = camera.pixel_grid().reshape(-1, 2)
+        pts = _triangulate_flat(camera, projector, uv, coord, k, iterations)
+    else:
+        # An undistorted projector's column is one exact plane: one compiled pass over the
+        # pixels with the camera's rays computed once per camera model (they are the
+        # undistortion of every pixel, 0.2 s at 1.3 MP, and the same for every view).
+        from fringescan.processing._kernels import ray_plane_kernel
+
+        R, t = projector.R, projector.t
+        o_w = np.asarray(camera.center, dtype=np.float64)
+        fx, skew, cx = projector.K[0]
+        plane = np.array([fx, skew, cx, projector.K[1, 1], projector.K[1, 2]], dtype=np.float64)
+        pts = np.empty((coord.size, 3))
+        valid = np.empty(coord.size, dtype=bool)
+        ray_plane_kernel(_pixel_rays(camera), np.ascontiguousarray(coord), o_w,
+                         np.asarray(R @ o_w + t, dtype=np.float64),
+                         np.ascontiguousarray(R, dtype=np.float64), plane, k, _PARALLEL_COS,
+                         pts, valid)
+        return TriangulationResult(points=pts.reshape(shape + (3,)), valid=valid.reshape(shape))
     pts = pts.reshape(shape + (3,))
     return TriangulationResult(points=pts, valid=np.all(np.isfinite(pts), axis=-1))
 
@@ -460,21 +497,14 @@ def organized_normals(points: np.ndarray) -> np.ndarray:
     >>> organized_normals(plane)[1, 1] + 0.0
     array([ 0.,  0., -1.])
     """
-    p = _check_organised(points)
-    n = np.full(p.shape, np.nan)
+    from fringescan.processing._kernels import normals_kernel
+
+    p = np.ascontiguousarray(_check_organised(points))
     if p.shape[0] < 3 or p.shape[1] < 3:
-        return n
-    du = p[1:-1, 2:] - p[1:-1, :-2]
-    dv = p[2:, 1:-1] - p[:-2, 1:-1]
-    c = np.cross(du, dv)
-    norm = np.linalg.norm(c, axis=-1, keepdims=True)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        c = np.where(norm > 0, c / norm, np.nan)
-    centre = p[1:-1, 1:-1]
-    flip = np.einsum("ijk,ijk->ij", c, -centre) < 0
-    c[flip] *= -1.0
-    n[1:-1, 1:-1] = c
-    n[~np.all(np.isfinite(n), axis=-1)] = np.nan
+        return np.full(p.shape, np.nan)
+    n = np.empty(p.shape)
+    # One compiled pass (the numpy version took 15 whole-array passes: 0.2-0.4 s at 1.3 MP).
+    normals_kernel(p, n)
     return n
 
 
@@ -521,32 +551,29 @@ def discontinuity_mask(points: np.ndarray, *, max_jump_mm: float | None = None,
     >>> discontinuity_mask(pts)[0].tolist()
     [True, True, False, False, True, True]
     """
-    p = _check_organised(points)
+    from fringescan.processing._kernels import clean_kernel, neighbour_distances_kernel
+
+    p = np.ascontiguousarray(_check_organised(points))
     if not (0 < max_angle_deg <= 90):
         raise ValueError(f"max_angle_deg must lie in (0, 90], got {max_angle_deg}")
-    finite = np.all(np.isfinite(p), axis=-1)
-    dh = np.linalg.norm(p[:, 1:] - p[:, :-1], axis=-1)  # (H, W-1), NaN if either is missing
-    dv = np.linalg.norm(p[1:] - p[:-1], axis=-1)  # (H-1, W)
+    if max_jump_mm is not None and (not np.isfinite(max_jump_mm) or max_jump_mm <= 0):
+        raise ValueError(f"max_jump_mm must be finite and positive, got {max_jump_mm!r}")
+    height, width = p.shape[:2]
+    # Image operations in compiled passes: distances to the right and lower neighbour
+    # (NaN if either is missing), then the jump and grazing tests per pixel.
+    dh = np.empty((height, max(width - 1, 0)))
+    dv = np.empty((max(height - 1, 0), width))
+    neighbour_distances_kernel(p, dh, dv)
     if max_jump_mm is None:
         all_d = np.concatenate([dh[np.isfinite(dh)], dv[np.isfinite(dv)]])
         if all_d.size == 0:
-            return finite.copy()
+            return np.all(np.isfinite(p), axis=-1)
         max_jump_mm = 5.0 * float(np.median(all_d))
-    elif not np.isfinite(max_jump_mm) or max_jump_mm <= 0:
-        raise ValueError(f"max_jump_mm must be finite and positive, got {max_jump_mm!r}")
-    with np.errstate(invalid="ignore"):
-        jh = dh > max_jump_mm  # NaN compares False: a missing neighbour is not a jump
-        jv = dv > max_jump_mm
-    jump = np.zeros(finite.shape, dtype=bool)
-    jump[:, 1:] |= jh
-    jump[:, :-1] |= jh
-    jump[1:] |= jv
-    jump[:-1] |= jv
     n = organized_normals(p)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        cos_a = np.einsum("ijk,ijk->ij", n, -p) / np.linalg.norm(p, axis=-1)
-        grazing = cos_a < np.cos(np.deg2rad(max_angle_deg))
-    return finite & ~jump & ~grazing
+    keep = np.empty((height, width), dtype=bool)
+    clean_kernel(p, dh, dv, float(max_jump_mm), float(np.cos(np.deg2rad(max_angle_deg))),
+                 keep, n)
+    return keep
 
 
 def points_to_cloud(points: np.ndarray, valid: np.ndarray | None = None,

@@ -20,11 +20,8 @@ computer-based topography and interferometry", JOSA 72 (1982) 156-160.
 from __future__ import annotations
 
 import math
-import os
-from concurrent.futures import ThreadPoolExecutor
 from typing import Any, NamedTuple
 
-import cv2
 import numpy as np
 import scipy.fft
 
@@ -33,9 +30,11 @@ __all__ = [
     "PhaseResult",
     "butterworth_highpass",
     "butterworth_lowpass",
+    "clipped_pixels",
     "detect_carrier",
     "phase_fft",
     "phase_from_equal_steps",
+    "phase_fit_residual",
     "phase_from_shifts",
     "phase_noise_std",
     "validity_mask",
@@ -91,44 +90,23 @@ def _as_image(image: Any, name: str = "image") -> np.ndarray:
 
 
 # --------------------------------------------------------------------------- phase shifting
-_CHUNK_ELEMENTS = 1 << 16  # pixels per chunk and frame: keeps a chunk's stack in cache
-_PARALLEL_MIN_PIXELS = 1 << 18
-
-
 def _apply_weights(stack: np.ndarray, weights: np.ndarray) -> PhaseResult:
     """Apply ``(3, N)`` weights giving ``(b sin Omega, b cos Omega, a)`` per pixel.
 
-    Works row chunk by row chunk (cache-resident, float64; one small matrix
-    product per chunk) and, for large images, on two threads: every numpy
-    call below releases the GIL.
+    One compiled pass (``_kernels.phase_kernel``, rows on every core): the N
+    frames are read once in their own dtype (uint8/uint16 frames are not
+    converted first), accumulated in float64 and the phase taken by a
+    polynomial atan2 accurate to about 1e-15 rad, so the speed does not depend
+    on whether the CPU's libm has a vectorised atan2 (numpy's ``arctan2`` is a
+    scalar loop without AVX-512: 47 ms for 1.3 MP, against about 10 ms for the
+    whole 4-step kernel).
     """
-    n, height, width = stack.shape
+    from fringescan.processing._kernels import phase_kernel
+
+    _, height, width = stack.shape
     block = np.empty((3, height, width), dtype=np.float64)
-    rows = max(1, _CHUNK_ELEMENTS // width)
-    bounds = [(r, min(r + rows, height)) for r in range(0, height, rows)]
-
-    def kernel(bound: tuple[int, int]) -> None:
-        r0, r1 = bound
-        x = stack[:, r0:r1].reshape(n, -1)
-        if x.dtype != np.float64:
-            x = x.astype(np.float64)
-        out = block[:, r0:r1].reshape(3, -1)
-        np.matmul(weights, x, out=out)
-        sin_part, cos_part = out[0], out[1]
-        # "+ 0.0" turns -0.0 into +0.0, so atan2 never returns -pi: range (-pi, pi].
-        np.add(sin_part, 0.0, out=sin_part)
-        # cv2.magnitude is the exact sqrt(S^2 + C^2) in one pass (np.hypot is 5x slower).
-        magnitude = cv2.magnitude(sin_part, cos_part)
-        np.arctan2(sin_part, cos_part, out=sin_part)
-        cos_part[:] = magnitude.ravel()
-
-    workers = min(2, os.cpu_count() or 1)
-    if workers > 1 and height * width >= _PARALLEL_MIN_PIXELS and len(bounds) > 1:
-        with ThreadPoolExecutor(workers) as pool:
-            list(pool.map(kernel, bounds))
-    else:
-        for bound in bounds:
-            kernel(bound)
+    phase_kernel(stack, np.ascontiguousarray(weights, dtype=np.float64),
+                 block[0], block[1], block[2])
     return PhaseResult(block[0], block[1], block[2])
 
 
@@ -220,10 +198,8 @@ def phase_from_equal_steps(images: np.ndarray) -> PhaseResult:
     -----
     Eq. 3.20: ``Omega = atan2(-S, C)`` with ``S = sum I_k sin alpha_k`` and
     ``C = sum I_k cos alpha_k`` (for equal shifts the matrix of Eq. 3.18 is
-    diagonal). Computed in float64 by one small matrix product per cache-sized
-    row chunk, on two threads for large images: measured 8.5-10 ms for four
-    1280 x 1024 float64 frames on a shared two-core machine (a plain
-    tensordot/hypot version takes about 40 ms).
+    diagonal). Computed in float64 in one compiled pass over the stack
+    (``benchmarks/bench_core.py`` prints it beside the memory-bandwidth floor).
 
     Examples
     --------
@@ -242,6 +218,62 @@ def phase_from_equal_steps(images: np.ndarray) -> PhaseResult:
     if np.issubdtype(stack.dtype, np.floating) and not np.isfinite(result.background).all():
         raise ValueError("images contain NaN or inf values")
     return result
+
+
+def phase_fit_residual(images: np.ndarray, result: PhaseResult,
+                       shifts: np.ndarray) -> np.ndarray:
+    """Sum of squared residuals of the N-step least-squares fit, per pixel.
+
+    Parameters
+    ----------
+    images : numpy.ndarray
+        The ``(N, H, W)`` stack the fit was made from.
+    result : PhaseResult
+        Its :func:`phase_from_shifts` / :func:`phase_from_equal_steps` result.
+    shifts : numpy.ndarray
+        ``(N,)`` phase shifts in radians.
+
+    Returns
+    -------
+    numpy.ndarray
+        ``(H, W)`` float64 ``sum_k (I_k - a - b cos(Omega + alpha_k))^2``.
+
+    Raises
+    ------
+    ValueError
+        On a shape mismatch.
+
+    Notes
+    -----
+    ``b cos(Omega + alpha_k) = (b cos Omega) cos alpha_k - (b sin Omega) sin
+    alpha_k``, so the model costs two fused multiply-adds per frame and the
+    stack is read once (``_kernels.residual_kernel``) instead of N passes of
+    cosines over whole arrays. Exact for any ``result`` (not only the fit's).
+
+    Examples
+    --------
+    >>> alpha = 2 * np.pi * np.arange(4) / 4
+    >>> stack = 100 + 40 * np.cos(0.3 + alpha)[:, None, None] + np.array([1.0, -1, 1, -1])[
+    ...     :, None, None]
+    >>> res = phase_from_equal_steps(stack)
+    >>> round(float(phase_fit_residual(stack, res, alpha)[0, 0]), 9)
+    4.0
+    """
+    from fringescan.processing._kernels import residual_kernel
+
+    stack = _as_stack(images)
+    alpha = np.asarray(shifts, dtype=np.float64)
+    if alpha.shape != (stack.shape[0],):
+        raise ValueError(f"shifts must have shape ({stack.shape[0]},), got {alpha.shape}")
+    shape = stack.shape[1:]
+    maps = [np.ascontiguousarray(m, dtype=np.float64) for m in result[:3]]
+    for name, arr in zip(("wrapped_phase", "modulation", "background"), maps, strict=True):
+        if arr.shape != shape:
+            raise ValueError(f"result.{name} has shape {arr.shape}, the images {shape}")
+    phi, b, a = maps
+    out = np.empty(shape)
+    residual_kernel(stack, np.cos(alpha), np.sin(alpha), phi, b, a, out)
+    return out
 
 
 def phase_noise_std(
@@ -696,8 +728,49 @@ def validity_mask(
         raise ValueError(f"min_modulation must be >= 0, got {min_modulation}")
     with np.errstate(invalid="ignore"):
         mask = mod >= min_modulation
-    if saturation_level is not None:
-        mask &= ~(stack >= saturation_level).any(axis=0)
-    if dark_level is not None:
-        mask &= ~(stack <= dark_level).any(axis=0)
+    if saturation_level is not None or dark_level is not None:
+        mask &= ~clipped_pixels(stack, saturation_level, dark_level)
     return mask
+
+
+def clipped_pixels(images: np.ndarray, saturation_level: float | None = None,
+                   dark_level: float | None = None) -> np.ndarray:
+    """Pixels that reach ``saturation_level`` or fall to ``dark_level`` in any frame.
+
+    Parameters
+    ----------
+    images : numpy.ndarray
+        ``(N, H, W)`` frames (any real dtype).
+    saturation_level, dark_level : float, optional
+        ``>=`` the first or ``<=`` the second in any frame counts; None skips a test.
+
+    Returns
+    -------
+    numpy.ndarray
+        ``(H, W)`` bool, True where clipped.
+
+    Raises
+    ------
+    ValueError
+        If ``images`` is not a non-empty 3-D stack.
+
+    Notes
+    -----
+    One compiled pass over the stack (``_kernels.clip_flags_kernel``).
+
+    Examples
+    --------
+    >>> clipped_pixels(np.array([[[10, 255, 0]], [[50, 200, 9]]]), 255, 0).tolist()
+    [[False, True, True]]
+    """
+    from fringescan.processing._kernels import clip_flags_kernel
+
+    stack = np.asarray(images)
+    if stack.ndim != 3 or stack.shape[0] < 1:
+        raise ValueError(f"images must be a stack (n, H, W), got shape {stack.shape}")
+    out = np.empty(stack.shape[1:], dtype=bool)
+    high = 0.0 if saturation_level is None else float(saturation_level)
+    low = 0.0 if dark_level is None else float(dark_level)
+    clip_flags_kernel(stack, high, low, saturation_level is not None, dark_level is not None,
+                      out)
+    return out

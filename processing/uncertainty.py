@@ -24,6 +24,7 @@ import numpy as np
 from fringescan.processing.camera import PinholeModel
 
 __all__ = [
+    "smoothed_noise",
     "PointUncertainty",
     "noise_from_residuals",
     "sensor_noise_sigma",
@@ -37,6 +38,8 @@ __all__ = [
     "sphere_spacing_error",
 ]
 
+
+_STEP_PX = 0.5  # central-difference step of dX/du_p, projector px (X is smooth in u_p)
 
 def sensor_noise_sigma(background: np.ndarray, *, full_well_e: float, max_code: int,
                        read_noise_e: float = 0.0, shot_noise: bool = True) -> np.ndarray:
@@ -128,9 +131,67 @@ def noise_from_residuals(images: np.ndarray, wrapped_phase: np.ndarray, modulati
     phi, b, a = (np.asarray(x, dtype=np.float64) for x in (wrapped_phase, modulation, background))
     if not (phi.shape == b.shape == a.shape == im.shape[1:]):
         raise ValueError(f"phase, modulation and background must have shape {im.shape[1:]}")
+    from fringescan.processing.phase import PhaseResult, phase_fit_residual
+
     alpha = 2 * np.pi * np.arange(n) / n
-    model = a[None] + b[None] * np.cos(phi[None] + alpha[:, None, None])
-    return np.sqrt(np.sum((im - model) ** 2, axis=0) / (n - 3))
+    # one compiled pass over the stack (4.8 s as whole-array passes for 16 x 1.3 MP frames)
+    rss = phase_fit_residual(im, PhaseResult(phi, b, a), alpha)
+    return np.sqrt(rss / (n - 3))
+
+
+def smoothed_noise(noise_sigma: np.ndarray, size: int = 7) -> np.ndarray:
+    """Local intensity noise: the root of the mean variance over a ``size`` x ``size`` window.
+
+    Parameters
+    ----------
+    noise_sigma : (H, W) array
+        Per-pixel noise estimates (counts), e.g. :func:`noise_from_residuals`;
+        NaN where unknown (left out of the means).
+    size : int
+        Odd window side in pixels, >= 1.
+
+    Returns
+    -------
+    (H, W) float64
+        ``sqrt(mean(sigma^2))`` over each window (NaN where a window holds no
+        finite value), borders mirrored.
+
+    Raises
+    ------
+    ValueError
+        For a map that is not 2-D or an even or non-positive ``size``.
+
+    Notes
+    -----
+    Each pixel's residual variance has ``N - 3`` degrees of freedom; averaging
+    the variances of ``size^2`` pixels is unbiased with ``size^2 (N - 3)``.
+    A median of ``sigma`` instead is biased low for few degrees of freedom:
+    ``sigma^2 chi^2_nu / nu`` has its median at 0.455 sigma^2 for nu = 1
+    (4 steps), i.e. a noise 33 % too small. Two box filters (OpenCV), about
+    10 ms at 1.3 MP where a 7 x 7 median filter takes 0.8-2 s.
+
+    Examples
+    --------
+    >>> s = np.full((5, 5), 2.0); s[2, 2] = np.nan
+    >>> float(smoothed_noise(s, 3)[2, 2])
+    2.0
+    """
+    import cv2
+
+    sig = np.asarray(noise_sigma, dtype=np.float64)
+    if sig.ndim != 2:
+        raise ValueError(f"noise_sigma must be an (H, W) map, got shape {sig.shape}")
+    if isinstance(size, bool) or not isinstance(size, (int, np.integer)) or size < 1 \
+            or size % 2 == 0:
+        raise ValueError(f"size must be an odd integer >= 1, got {size!r}")
+    ok = np.isfinite(sig)
+    var = np.where(ok, sig * sig, 0.0)
+    k = (int(size), int(size))
+    total = cv2.boxFilter(var, -1, k, normalize=False, borderType=cv2.BORDER_REFLECT)
+    count = cv2.boxFilter(ok.astype(np.float64), -1, k, normalize=False,
+                          borderType=cv2.BORDER_REFLECT)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.sqrt(np.where(count > 0.5, total / count, np.nan))
 
 
 def coordinate_sigma(modulation: np.ndarray, noise_sigma: np.ndarray | float, n_steps: int,
@@ -190,7 +251,7 @@ def coordinate_sigma(modulation: np.ndarray, noise_sigma: np.ndarray | float, n_
 
 def point_sigma(camera: PinholeModel, projector: PinholeModel, camera_uv: np.ndarray,
                 projector_coord: np.ndarray, sigma_coord: np.ndarray | float, *,
-                axis: str = "x", step_px: float = 0.5) -> tuple[np.ndarray, np.ndarray]:
+                axis: str = "x", step_px: float = _STEP_PX) -> tuple[np.ndarray, np.ndarray]:
     """Point standard deviation (mm) from the projector-coordinate standard deviation.
 
     Parameters
@@ -329,8 +390,19 @@ def point_uncertainty(camera: PinholeModel, projector: PinholeModel,
                            calibration_sigma_px=calibration_sigma_px)
     s_phi = np.sqrt(np.clip(s_u ** 2 - calibration_sigma_px ** 2, 0, None)) * 2 * np.pi \
         / float(period_px)
-    out = np.full(shape, np.nan)
     ok = np.isfinite(u) & np.isfinite(s_u)
+    if not np.any(projector.dist):
+        # The same central difference as point_sigma, on the organised grid: triangulate's
+        # compiled ray-plane pass with the cached camera rays (5x faster at 1.3 MP).
+        from fringescan.processing.geometry import triangulate
+
+        h = _STEP_PX
+        u_ok = np.where(ok, u, np.nan)
+        d = triangulate(camera, projector, u_ok + h, axis=axis).points
+        d -= triangulate(camera, projector, u_ok - h, axis=axis).points
+        out = np.sqrt(np.einsum("ijk,ijk->ij", d, d)) * (s_u / (2 * h))
+        return PointUncertainty(out, s_u, s_phi)
+    out = np.full(shape, np.nan)
     uv = camera.pixel_grid()[ok]
     sig, _ = point_sigma(camera, projector, uv, u[ok], s_u[ok], axis=axis)
     out[ok] = sig
