@@ -1104,6 +1104,13 @@ PROTOCOLS: dict[str, Protocol] = {
     "fft-single": Protocol("fft-single", (16,), 1, method="fft", white_black=False),
     # 1920 / 32 = 60 periods -> 6 Gray bits (64 codes), plus the complementary pattern.
     "graycode-4step": Protocol("graycode-4step", (32,), 4, gray_bits=6, complementary_gray=True),
+    # Three-frequency heterodyne (processing/heterodyne.py): 64, 58 and 53 fringes across
+    # 2304 px (36, 39.7, 43.5 px); their beat of beats (64 - 2*58 + 53 = 1 fringe) is 2304 px,
+    # which covers the 1920 px DMD with a sixth of the circle spare for the noisy beat's cut
+    # (a beat of exactly 1920 px has none: order errors at the edges). Unwrap with the
+    # unwrap.heterodyne node; unwrap.temporal refuses these periods (no single fringe).
+    "heterodyne-3f": Protocol("heterodyne-3f", tuple(2304.0 / n for n in (53, 58, 64)), 4,
+                              bit_depth=8),
 }
 
 

@@ -301,6 +301,7 @@ def test_presets():
     assert set(PROTOCOLS) == {
         "thesis-sculpture", "fast-4step", "thesis-cylinder", "demo", "fft-single",
         "graycode-4step",
+        "heterodyne-3f",
     }  # fmt: skip
     s = get_protocol("thesis-sculpture")
     assert s.periods_px == (2048, 512, 256, 128, 64, 32, 16, 8, 4)
