@@ -37,7 +37,7 @@ stamp=.venv/.fringescan-installed
 if [ ! -f "$stamp" ] || [ setup.cfg -nt "$stamp" ] || [ pyproject.toml -nt "$stamp" ]; then
   echo "setup: installing fringescan and its dependencies into .venv (first time: a few minutes)"
   .venv/bin/python -m pip install -q --upgrade pip setuptools wheel
-  .venv/bin/python -m pip install -q -e ".[test,gui,bench,hardware]"
+  .venv/bin/python -m pip install -q -e ".[test,gui,bench,hardware,batch]"
   touch "$stamp"
 fi
 .venv/bin/python -c "import fringescan.processing, open3d, cv2; print('setup: ok, open3d', open3d.__version__, 'opencv', cv2.__version__)"
