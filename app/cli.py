@@ -238,6 +238,11 @@ def _cmd_process(args: argparse.Namespace) -> int:
     from fringescan.processing.session import Session
 
     session = Session.open(args.session)
+    from fringescan.processing.stereo import is_two_camera_manifest
+
+    if is_two_camera_manifest(session.manifest):
+        return _fail(f"{args.session} is a two-camera session (manifest 'cameras'): measure it "
+                     f"with `fringescan stereo process {args.session}`")
     if args.outputs == "phase" and args.graph:
         return _fail("--outputs phase runs the built-in 'phase-only' graph; leave out --graph "
                      f"{args.graph} (or put the phase outputs into your graph's outputs)")
@@ -324,7 +329,10 @@ def _cmd_process(args: argparse.Namespace) -> int:
 def _default_graph_for(session, outputs: str = "points") -> str:
     if outputs == "phase":
         return "phase-only"
-    method = session.manifest.get("protocol", {}).get("method", "phase-shift")
+    protocol = session.manifest.get("protocol", {})
+    if str(protocol.get("name", "")).startswith("heterodyne"):
+        return "heterodyne"  # close periods: beats, not a single-fringe level
+    method = protocol.get("method", "phase-shift")
     return "fft-single" if method == "fft" else "thesis-sculpture"
 
 
@@ -493,13 +501,29 @@ def build_parser() -> argparse.ArgumentParser:
     pr = sub.add_parser("protocols", help="list the built-in pattern protocols")
     pr.set_defaults(func=cmd_protocols)
 
-    from fringescan.app import cli_calibrate, cli_check, cli_devices, cli_gui, cli_stitch
+    from fringescan.app import (
+        cli_batch,
+        cli_calibrate,
+        cli_check,
+        cli_devices,
+        cli_edit,
+        cli_gui,
+        cli_stitch,
+    )
 
     cli_devices.add_commands(sub)
     cli_check.add_commands(sub)
     cli_calibrate.add_commands(sub)
     cli_stitch.add_commands(sub)
     cli_gui.add_commands(sub)
+    cli_batch.add_commands(sub)
+    cli_edit.add_commands(sub)
+    from fringescan.app import cli_stream
+
+    cli_stream.add_commands(sub)
+    from fringescan.app import cli_stereo
+
+    cli_stereo.add_commands(sub)
     return ap
 
 

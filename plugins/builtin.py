@@ -326,6 +326,7 @@ class PhaseSetNode(Node):
 
     def run(self, inputs: dict, params: dict, progress: Progress) -> dict:
         from fringescan.processing.phase import (
+            clipped_pixels,
             phase_from_equal_steps,
             phase_from_shifts,
             validity_mask,
@@ -368,7 +369,7 @@ class PhaseSetNode(Node):
                                saturation_level=saturation, dark_level=params["dark_level"])
             valid = ok if valid is None else valid & ok
             wrapped.append(result.wrapped_phase)
-            saturated |= (images >= full_scale).any(axis=0)
+            saturated |= clipped_pixels(images, full_scale)  # one pass, no boolean stack
             if n > 3:
                 rss += _fit_residual_ss(images, result, np.asarray(shifts, dtype=np.float64))
                 dof += n - 3
@@ -424,11 +425,10 @@ def _check_stack_sizes(frames: dict, keys: list) -> None:
 
 def _fit_residual_ss(images: np.ndarray, result: Any, shifts: np.ndarray) -> np.ndarray:
     """Sum over the frames of (I_k - a - b cos(phi + alpha_k))^2, the N-step fit's residual."""
-    out = np.zeros(images.shape[1:])
-    a, b, phi = result.background, result.modulation, result.wrapped_phase
-    for img, alpha in zip(images, shifts, strict=True):
-        out += (img - a - b * np.cos(phi + alpha)) ** 2
-    return out
+    from fringescan.processing.phase import phase_fit_residual
+
+    # one pass over the stack (|I|^2 minus the fit's projection), not N passes of cosines
+    return phase_fit_residual(images, result, shifts)
 
 
 def _expected_variance(intensity: np.ndarray, noise: dict) -> np.ndarray:
@@ -488,7 +488,7 @@ class FFTPhaseNode(Node):
     """Single-image Fourier-transform (Takeda) phase."""
 
     type_name = "phase.fft"
-    version = 1
+    version = 2
     category = "phase"
     description = "Wrapped phase of one fringe image by the Fourier-transform method (phase_fft)."
     inputs = (
@@ -505,6 +505,11 @@ class FFTPhaseNode(Node):
         Param("period_px", "float", 16.0, range=(2.0, 100000.0), unit="px",
               description="which period's stack to take from frames"),
         Param("frame", "int", 0, range=(0, 1000), description="which frame of that stack"),
+        Param("method", "choice", "planned", choices=("planned", "2d"),
+              description="planned: 1-D FFTs along the fringes in float32, the Butterworth "
+                          "band precomputed per size (processing/ftp.py; video rate); 2d: the "
+                          "2-D spectrum with the border correction (phase_fft; slower, exact "
+                          "to the border, the window and high-pass below apply)"),
         Param("window", "choice", "butterworth", choices=("butterworth", "square"),
               description="carrier-lobe filter: Butterworth band-pass or square window"),
         Param("order", "int", 4, range=(1, 20), description="Butterworth order n (Eq. 3.9)"),
@@ -535,6 +540,18 @@ class FFTPhaseNode(Node):
                                  f"{stack.shape[0]}")
             image = stack[params["frame"]]
         check_cancelled(progress)
+        if params["method"] == "planned":
+            from fringescan.processing.ftp import ftp_phase
+            from fringescan.processing.phase import detect_carrier
+
+            img = np.asarray(image, dtype=np.float64)
+            f_u, f_v = detect_carrier(img)
+            r = ftp_phase(img, (f_u, f_v), order=params["order"])
+            ph = np.asarray(r.wrapped_phase, dtype=np.float64)
+            if params["remove_carrier"]:
+                v, u = np.mgrid[0:img.shape[0], 0:img.shape[1]]
+                ph = np.angle(np.exp(1j * (ph - 2 * np.pi * (f_u * u + f_v * v))))
+            return {"phase": ph, "modulation": np.asarray(r.modulation, dtype=np.float64)}
         r = phase_fft(image, window=params["window"], order=params["order"],
                       cutoff=params["cutoff"], highpass_cutoff=params["highpass_cutoff"],
                       remove_carrier=params["remove_carrier"])
@@ -1177,17 +1194,22 @@ def _registry() -> Any:
         reg.register(cls, origin="builtin")
     for cls in CALIBRATION_NODES:  # the shipped graphs use geometry.point_uncertainty
         reg.register(cls, origin="calibration")
+    from fringescan.plugins.heterodyne_nodes import NODES as HETERODYNE_NODES
+
+    for cls in HETERODYNE_NODES:  # the `heterodyne` graph
+        reg.register(cls, origin="heterodyne")
     return reg
 
 
-def _triangulation_chain(phase_set: dict, clean: dict) -> Graph:
+def _triangulation_chain(phase_set: dict, clean: dict, unwrap: str = "unwrap.temporal"
+                         ) -> Graph:
     g = Graph(registry=_registry())
     g.add_node("source.session_view", node_id="source")
     # The projector's measured response (`calibrate gamma`) linearises the frames when the
     # calibration has one; without, the frames pass unchanged (and the node says so).
     g.add_node("calibration.gamma_correct", node_id="gamma")
     g.add_node("phase.phase_set", phase_set, node_id="phase")
-    g.add_node("unwrap.temporal", node_id="unwrap")
+    g.add_node(unwrap, node_id="unwrap")
     g.add_node("geometry.projector_coordinate", node_id="projector")
     g.add_node("geometry.triangulate", node_id="triangulate")
     g.add_node("geometry.clean_cloud", clean, node_id="clean")
@@ -1233,10 +1255,19 @@ def builtin_graphs() -> dict[str, Graph]:
     every period, the absolute phase of the finest, its mask and the
     projector-coordinate map (float32 TIFF in ``results/``, no points).
 
+    ``heterodyne``: the ``fast-4step`` chain with ``unwrap.heterodyne`` (beat
+    chains of close periods, as the ``heterodyne-3f`` protocol captures).
+
+    ``thesis-session``: a whole session in one graph: ``session.views`` runs
+    ``thesis-sculpture`` on every turntable view (the clouds keep their view,
+    angle and prior pose), then registration, Poisson meshing and the
+    session's ``model/`` files, with the parameters of ``fringescan stitch``
+    and ``fringescan mesh``.
+
     Examples
     --------
     >>> sorted(builtin_graphs())
-    ['fast-4step', 'fft-single', 'phase-only', 'thesis-sculpture']
+    ['fast-4step', 'fft-single', 'heterodyne', 'phase-only', 'thesis-sculpture', 'thesis-session']
     """
     graphs = {
         "thesis-sculpture": _triangulation_chain({}, {}),
@@ -1244,6 +1275,9 @@ def builtin_graphs() -> dict[str, Graph]:
         # ask for twice the modulation and drop more grazing points
         "fast-4step": _triangulation_chain({"min_modulation": 2 * DEFAULT_MIN_MODULATION},
                                            {"max_angle_deg": 70.0}),
+        # close periods (e.g. 64, 58, 53 fringes): beats instead of a single-fringe level
+        "heterodyne": _triangulation_chain({"min_modulation": 2 * DEFAULT_MIN_MODULATION},
+                                           {"max_angle_deg": 70.0}, unwrap="unwrap.heterodyne"),
     }
     g = Graph(registry=_registry())
     # Subtract the wrapped phases first and unwrap the difference once: unwrapping the
@@ -1273,6 +1307,29 @@ def builtin_graphs() -> dict[str, Graph]:
                 "projector.projector_coord"):
         g.add_output(ref)
     graphs["phase-only"] = g
+    from fringescan.plugins.session_nodes import NODES as SESSION_NODES
+    from fringescan.plugins.stitching_nodes import NODES as STITCHING_NODES
+
+    reg = _registry()
+    for cls in STITCHING_NODES + SESSION_NODES:
+        reg.register(cls, origin="builtin")
+    g = Graph(registry=reg)
+    g.add_node("session.views", node_id="views")
+    # the defaults of `fringescan stitch` and `fringescan mesh` (the session panel's buttons)
+    g.add_node("stitch.register_views", {"voxel_mm": 1.0, "min_fitness": 0.3, "seed": 0},
+               node_id="register")
+    g.add_node("mesh.poisson", {"depth": 8, "trim": 0.02, "voxel_mm": 0.5},
+               node_id="mesh")
+    g.add_node("session.save_model", node_id="model")
+    for src, dst in [("views.views", "register.views"), ("views.views", "mesh.views"),
+                     ("register.registration", "mesh.registration"),
+                     ("views.views", "model.views"), ("register.registration",
+                                                      "model.registration"),
+                     ("mesh.mesh", "model.mesh")]:
+        g.connect(src, dst)
+    g.add_output("views.report")
+    g.add_output("model.path")
+    graphs["thesis-session"] = g
     return graphs
 
 

@@ -152,7 +152,7 @@ class PointUncertaintyNode(Node):
     """Per-point standard deviation (mm) from the phase noise, attached to the cloud."""
 
     type_name = "geometry.point_uncertainty"
-    version = 1
+    version = 2
     category = "geometry"
     description = ("First-order propagation of the phase noise sqrt(2/N) sigma/b through the "
                    "triangulation; adds 'uncertainty' (mm) to the cloud, which is written "
@@ -207,9 +207,11 @@ class PointUncertaintyNode(Node):
 
             r = phase_from_equal_steps(stack)
             s = noise_from_residuals(stack, r.wrapped_phase, r.modulation, r.background)
-            from scipy.ndimage import median_filter
+            from fringescan.processing.uncertainty import smoothed_noise
 
-            noise = median_filter(s, size=7)  # each pixel has only N - 3 degrees of freedom
+            # each pixel has only N - 3 degrees of freedom: pool 7 x 7 neighbours, as the root
+            # of the mean variance (unbiased; the median of sigma read 0.67 sigma at 4 steps)
+            noise = smoothed_noise(s, 7)
         check_cancelled(progress)
         valid = np.asarray(cloud.get("valid", np.ones(b.shape, bool)), bool)
         coord = np.where(valid, pc["coord"], np.nan)
