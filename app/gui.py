@@ -5,34 +5,54 @@ which imports this module only when the command runs) or :func:`main`. The
 window opens before the heavy modules load: the VTK viewport (pyvista, VTK) is
 created just after the window is shown, and open3d loads when the first capture starts.
 
-Layout: the session panel on the left (device, object, protocol, bit depth
-with the Table 4.1 frame rate, exposure, live preview, the ring of turntable
-views, capture, process, rescan, stitch + mesh and cancel); tabs for the 3D
-viewport with its cutting plane and cross-section profile, the image views,
-the processing-graph editor and the live camera image; File menu for projects
-(new, open, save, recent), sessions, graphs and exports (the stitched mesh as
-STL/PLY/OBJ/GLB/STEP, shown clouds and meshes as PLY/OBJ/STL/VTP, screenshots).
+Layout: the session panel in a dock on the left (device, object, protocol, bit
+depth with the Table 4.1 frame rate, exposure, live preview, the ring of
+turntable views, capture, process, rescan, stitch + mesh and cancel), the
+cutting plane and its cross-section profile in a dock on the right; both docks
+scroll, can be closed (View menu brings them back), tabbed or floated, so the
+window fits 1280 x 720 px (and 1920 x 1080 at 150 %). Tabs for the 3D
+viewport, the image views, the processing-graph editor and the live camera
+image; File menu for projects (new, open, save, recent), sessions, graphs and
+exports (the stitched mesh as STL/PLY/OBJ/GLB/STEP, shown clouds and meshes as
+PLY/OBJ/STL/VTP, screenshots); Session menu for the work with its keys
+(:data:`SHORTCUTS`); Help menu with the keyboard shortcuts and About.
+
+The window remembers its geometry, its docks and the last project
+(``QSettings``), asks before closing while work runs or edits are unsaved
+(Save / Discard / Cancel), and autosaves an edited project to a recovery file
+that the next start offers to restore (:meth:`MainWindow.offer_recovery`).
+While Process runs, each view's cloud is drawn as soon as that view is done.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import sys
 import time
 from pathlib import Path
 from typing import Any
 
-from PySide6.QtCore import Qt, QTimer
+import numpy as np
+from PySide6.QtCore import QDateTime, Qt, QThread, QTimer, Signal
 from PySide6.QtGui import QAction, QKeySequence
 from PySide6.QtWidgets import (
     QApplication,
+    QDialog,
+    QDialogButtonBox,
     QDockWidget,
     QFileDialog,
+    QHeaderView,
+    QLabel,
     QMainWindow,
     QMessageBox,
-    QSplitter,
+    QScrollArea,
+    QTableWidget,
+    QTableWidgetItem,
     QTabWidget,
+    QVBoxLayout,
+    QWidget,
 )
 
 from fringescan.app.graph_editor import GraphEditor
@@ -43,9 +63,98 @@ from fringescan.app.section_view import SectionTool
 from fringescan.app.session_panel import CaptureSettings, SessionPanel
 from fringescan.app.viewport import Viewport
 
-__all__ = ["MainWindow", "main"]
+__all__ = ["AUTOSAVE_MS", "SHORTCUTS", "MainWindow", "component_versions", "main"]
 
 TAB_VIEWPORT, TAB_IMAGES, TAB_GRAPH, TAB_LIVE = 0, 1, 2, 3
+
+# The window's own keys. Function keys for the work, so that the digits 1-7 and the
+# numeric keypad stay free for the 3D view's standard views, and no plain letter is
+# taken from the viewport or the graph editor.
+SHORTCUTS = {
+    "capture": "F5",
+    "process": "F6",
+    "process_again": "Shift+F6",
+    "model": "F7",
+    "rescan": "F8",
+    "live": "F9",
+    "cancel": "Ctrl+.",
+    "check": "Ctrl+Shift+K",
+    "shortcuts": "F1",
+}
+
+AUTOSAVE_MS = 60_000  # an edited project is written to the recovery file once a minute
+
+
+def component_versions() -> dict[str, str]:
+    """Versions of fringescan and the libraries it measures with, for Help > About.
+
+    Read from the installed distributions' metadata, so nothing heavy (VTK,
+    Open3D) is imported to show them.
+
+    Examples
+    --------
+    >>> v = component_versions()
+    >>> list(v)[:3]
+    ['fringescan', 'Python', 'Qt']
+    """
+    import importlib.metadata as md
+    import platform
+
+    from PySide6 import __version__ as pyside_version
+    from PySide6.QtCore import qVersion
+
+    def dist(*names: str) -> str:
+        for name in names:
+            try:
+                return md.version(name)
+            except md.PackageNotFoundError:
+                continue
+        return "not installed"
+
+    return {"fringescan": dist("fringescan"),
+            "Python": platform.python_version(),
+            "Qt": f"{qVersion()} (PySide6 {pyside_version})",
+            "VTK": dist("vtk"),
+            "Open3D": dist("open3d", "open3d-cpu"),
+            "OpenCV": dist("opencv-python", "opencv-python-headless",
+                           "opencv-contrib-python", "opencv-contrib-python-headless"),
+            "numpy": np.__version__}
+
+
+def _scrolled(widget: QWidget) -> QScrollArea:
+    """``widget`` in a scroll area: a long form stays reachable on a small screen."""
+    area = QScrollArea()
+    area.setWidget(widget)
+    area.setWidgetResizable(True)
+    area.setFrameShape(QScrollArea.NoFrame)
+    return area
+
+
+class _CloudReader(QThread):
+    """Reads one processed view's cloud off the GUI thread, thinned and placed by the
+    turntable as :meth:`Viewport.show_session` places it."""
+
+    read = Signal(str, object, object)
+
+    def __init__(self, name: str, path: Path, every: int, angle_deg: float, axis_point: Any,
+                 axis_direction: Any, parent: Any = None) -> None:
+        super().__init__(parent)
+        self._args = (name, path, max(int(every), 1), angle_deg, axis_point, axis_direction)
+
+    def run(self) -> None:  # noqa: D102
+        from fringescan.app.viewport import cloud_in_object_frame
+        from fringescan.processing.session import read_ply
+
+        name, path, k, angle, c, d = self._args
+        try:
+            ply = read_ply(path)
+        except (OSError, ValueError):  # replaced meanwhile: the final show_session draws it
+            return
+        pts = np.stack([ply["x"][::k], ply["y"][::k], ply["z"][::k]], axis=1).astype(float)
+        if c is not None and d is not None:
+            pts = cloud_in_object_frame(pts, angle, c, d)
+        skip = {"x", "y", "z", "nx", "ny", "nz", "row", "col", "red", "green", "blue"}
+        self.read.emit(name, pts, {key: v[::k] for key, v in ply.items() if key not in skip})
 
 
 def _default_graph_document() -> dict:
@@ -70,34 +179,27 @@ class MainWindow(QMainWindow):
     def __init__(self, settings: Any = None, registry: Any = None) -> None:
         super().__init__()
         self.setWindowTitle("fringescan")
-        self.resize(1500, 920)
         self.project_path: Path | None = None
         self.recent = RecentFiles(settings)
+        self.settings = self.recent.settings
+        self.setDockOptions(QMainWindow.AnimatedDocks | QMainWindow.AllowTabbedDocks
+                            | QMainWindow.AllowNestedDocks)
 
         self.session_panel = SessionPanel()
-        dock = QDockWidget("Session", self)
-        dock.setObjectName("session_dock")
-        dock.setWidget(self.session_panel)
-        dock.setFeatures(QDockWidget.DockWidgetMovable | QDockWidget.DockWidgetFloatable)
-        self.addDockWidget(Qt.LeftDockWidgetArea, dock)
-
+        self.session_dock = self._dock("Session", "session_dock", self.session_panel,
+                                       Qt.LeftDockWidgetArea)
         self.viewport = Viewport()
         self.section_tool = SectionTool(self.viewport)
-        view3d = QSplitter(Qt.Horizontal)
-        view3d.addWidget(self.viewport)
-        view3d.addWidget(self.section_tool)
-        view3d.setStretchFactor(0, 1)
-        view3d.setStretchFactor(1, 0)
-        view3d.setCollapsible(0, False)
-        view3d.setSizes([1000, 380])
+        self.section_dock = self._dock("Cutting plane", "section_dock", self.section_tool,
+                                       Qt.RightDockWidgetArea)
         self.images = ImageViews()
         self.editor = GraphEditor(registry=registry, document=_default_graph_document())
         self.live = LivePreview()
         self.tabs = QTabWidget()
-        self.tabs.addTab(view3d, "3D view")
-        self.tabs.addTab(self.images, "Images")
+        self.tabs.addTab(self.viewport, "3D view")
+        self.tabs.addTab(_scrolled(self.images), "Images")
         self.tabs.addTab(self.editor, "Processing graph")
-        self.tabs.addTab(self.live, "Live")  # last: saved projects keep their tab indices
+        self.tabs.addTab(_scrolled(self.live), "Live")  # last: projects keep their tab indices
         self.setCentralWidget(self.tabs)
         self.session_panel.live_requested.connect(self._start_live)
         # the preview never competes with a capture or a stitch for the CPU
@@ -116,17 +218,70 @@ class MainWindow(QMainWindow):
         self.session_panel.work_failed.connect(lambda m: self.statusBar().showMessage(m, 10000))
         self.editor.run_finished.connect(self._graph_run_finished)
         self.viewport.picked.connect(lambda p, text: self.statusBar().showMessage(text))
+        self.session_panel.view_processed.connect(self._draw_processed_view)
+        self._readers: list[_CloudReader] = []
         self._build_menus()
         self.statusBar().showMessage("ready")
         self._viewport_started = False
+        self._restore_layout()
+        self._saved_state = self._edit_state()
+        self.autosave_timer = QTimer(self)
+        self.autosave_timer.setInterval(AUTOSAVE_MS)
+        self.autosave_timer.timeout.connect(self.autosave)
+        self.autosave_timer.start()
+
+    def _dock(self, title: str, name: str, widget: QWidget, area: Any) -> QDockWidget:
+        dock = QDockWidget(title, self)
+        dock.setObjectName(name)
+        dock.setWidget(_scrolled(widget))
+        dock.setFeatures(QDockWidget.DockWidgetMovable | QDockWidget.DockWidgetFloatable
+                         | QDockWidget.DockWidgetClosable)
+        self.addDockWidget(area, dock)
+        return dock
+
+    def _restore_layout(self) -> None:
+        """The geometry and docks of the last session, else a size that fits the screen."""
+        geometry = self.settings.value("window/geometry")
+        state = self.settings.value("window/state")
+        if geometry is not None:
+            self.restoreGeometry(geometry)
+        else:
+            screen = QApplication.primaryScreen()
+            avail = screen.availableGeometry() if screen is not None else None
+            w, h = 1500, 920
+            if avail is not None:
+                w, h = min(w, avail.width()), min(h, avail.height())
+            self.resize(w, h)
+        if state is not None:
+            self.restoreState(state)
+
+    def _save_layout(self) -> None:
+        self.settings.setValue("window/geometry", self.saveGeometry())
+        self.settings.setValue("window/state", self.saveState())
+        self.settings.sync()
 
     # ----------------------------------------------------------------- menus
-    def _action(self, menu: Any, text: str, slot: Any, shortcut: Any = None) -> QAction:
+    def _action(self, menu: Any, text: str, slot: Any, shortcut: Any = None,
+                tip: str = "") -> QAction:
         a = QAction(text, self)
         if shortcut is not None:
             a.setShortcut(QKeySequence(shortcut))
+        if tip:
+            a.setStatusTip(tip)
         a.triggered.connect(lambda *_: slot())
         menu.addAction(a)
+        return a
+
+    def _work_action(self, menu: Any, key: str, text: str, slot: Any, button: Any = None
+                     ) -> QAction:
+        """A Session-menu action with its key; the panel's button shows the key too."""
+        a = self._action(menu, text, slot, SHORTCUTS[key])
+        keys = QKeySequence(SHORTCUTS[key]).toString(QKeySequence.NativeText)
+        if button is not None:
+            tip = button.toolTip()
+            button.setToolTip(f"{tip} ({keys})" if tip else f"{text.rstrip('.')} ({keys})")
+            a.setToolTip(button.toolTip())
+        self.work_actions[key] = a
         return a
 
     def _build_menus(self) -> None:
@@ -146,7 +301,7 @@ class MainWindow(QMainWindow):
         self._action(m, "Export shown clouds and meshes...", self._export_dialog)
         self._action(m, "Export screenshot...", self._screenshot_dialog)
         m.addSeparator()
-        self._action(m, "Quit", self.close, QKeySequence.Quit)
+        self._action(m, "Quit", self.request_close, QKeySequence.Quit)
         e = self.menuBar().addMenu("&Edit")
         undo = self.editor.undo_stack.createUndoAction(self, "Undo")
         undo.setShortcut(QKeySequence.Undo)
@@ -155,7 +310,19 @@ class MainWindow(QMainWindow):
         e.addAction(undo)
         e.addAction(redo)
         c = self.menuBar().addMenu("&Session")
-        self._action(c, "Check session...", self.check_session_dialog)
+        p = self.session_panel
+        self.work_actions: dict[str, QAction] = {}
+        self._work_action(c, "capture", "Capture", lambda: p.capture(), p.capture_button)
+        self._work_action(c, "process", "Process", lambda: p.process(), p.process_button)
+        self._work_action(c, "process_again", "Process again (every captured view)",
+                          lambda: p.process(redo=True))
+        self._work_action(c, "rescan", "Rescan the selected view", lambda: p.rescan(),
+                          p.rescan_button)
+        self._work_action(c, "model", "Stitch + mesh", lambda: p.build_model(), p.model_button)
+        self._work_action(c, "live", "Live preview", p.live_button.click, p.live_button)
+        self._work_action(c, "cancel", "Cancel the running work", p.cancel, p.cancel_button)
+        c.addSeparator()
+        self._work_action(c, "check", "Check session...", self.check_session_dialog)
         r = self.menuBar().addMenu("&Rig")
         self._action(r, "Choose rig file...", lambda: self._choose_device("choose"))
         self._action(r, "New rig from the detected devices...",
@@ -165,6 +332,12 @@ class MainWindow(QMainWindow):
         for name in ("camera", "top", "side", "isometric"):
             self._action(v, f"Look from {name}", lambda n=name: self.viewport.set_standard_view(n))
         self._action(v, "Reset view", self.viewport.reset_view)
+        v.addSeparator()
+        for dock in (self.session_dock, self.section_dock):
+            v.addAction(dock.toggleViewAction())  # a closed dock comes back from here
+        h = self.menuBar().addMenu("&Help")
+        self._work_action(h, "shortcuts", "Keyboard shortcuts", self.shortcuts_dialog)
+        self._action(h, "About fringescan", self.about_dialog)
 
     def _fill_recent(self) -> None:
         self.recent_menu.clear()
@@ -180,14 +353,208 @@ class MainWindow(QMainWindow):
             QTimer.singleShot(100, self.viewport.ensure_interactor)
 
     def closeEvent(self, event: Any) -> None:  # noqa: D102
+        # The user's close (the window's close button) asks like File > Quit; a close
+        # from the program itself (its shutdown, a script) does not.
+        if event.spontaneous() and not self.confirm_close():
+            event.ignore()
+            return
+        self._save_layout()
+        self.autosave_timer.stop()
+        self.remove_recovery()
         self.session_panel.cancel()
         self.editor.cancel()
         self.live.stop()
+        for reader in list(self._readers):  # one PLY read each: short
+            reader.wait(10000)
         self.session_panel.wait(20000)
         self.editor.wait(20000)
         self.section_tool.set_enabled(False)
         self.viewport.close_interactor()
         super().closeEvent(event)
+
+    # ----------------------------------------------------------------- closing, autosave
+    def running_work(self) -> str:
+        """What runs now, in words ("" when nothing does)."""
+        parts = []
+        if self.session_panel.is_busy:
+            what = {"capture": "a capture", "process": "processing", "model": "stitch + mesh",
+                    "export": "an export"}.get(self.session_panel._kind, "work")
+            msg = self.session_panel.last_progress_message
+            parts.append(what + (f" ({msg})" if msg else ""))
+        if self.editor.is_running:
+            parts.append("a graph run in the editor")
+        return " and ".join(parts)
+
+    def _edit_state(self) -> str:
+        """What a save keeps of the user's edits (the camera pose is not an edit)."""
+        p = self.project()
+        return json.dumps({"session": p.session, "graph": p.graph,
+                           "settings": p.session_settings}, sort_keys=True, default=str)
+
+    def mark_saved(self) -> None:
+        """Take what is shown now as the saved state (nothing to ask about on close)."""
+        self._saved_state = self._edit_state()
+
+    def is_modified(self) -> bool:
+        """True when the project (session, settings or graph) changed since it was saved."""
+        return self._edit_state() != self._saved_state
+
+    def confirm_close(self) -> bool:
+        """Ask before closing while work runs or edits are unsaved; True: go on closing.
+
+        Save saves the project (asking for a file when it has none), Discard
+        closes without saving; both stop the running work (finished frames and
+        views stay on disk). Cancel keeps the window open.
+        """
+        work, modified = self.running_work(), self.is_modified()
+        if not work and not modified:
+            return True
+        lines = []
+        if work:
+            lines.append(f"Running: {work}. Closing stops it; what is finished stays on "
+                         "disk and Capture or Process resumes it.")
+        if modified:
+            name = self.project_path.name if self.project_path else "the new project"
+            lines.append(f"{name} has unsaved changes (session, settings or graph).")
+        box = QMessageBox(QMessageBox.Warning, "fringescan", "\n\n".join(lines),
+                          QMessageBox.Save | QMessageBox.Discard | QMessageBox.Cancel, self)
+        box.setObjectName("close_question")
+        box.setInformativeText("Save the project before closing?")
+        box.setDefaultButton(QMessageBox.Save)
+        box.exec()
+        answer = box.standardButton(box.clickedButton())
+        if answer == QMessageBox.Save:
+            return self._save_project_dialog()
+        return answer == QMessageBox.Discard
+
+    def request_close(self) -> bool:
+        """File > Quit: ask (:meth:`confirm_close`), then close; True when it closed."""
+        if not self.confirm_close():
+            return False
+        return bool(self.close())
+
+    def recovery_path(self) -> Path:
+        """The autosave file, beside the settings file (a test's settings keep it apart)."""
+        return Path(self.settings.fileName()).parent / "fringescan-recovery.fsproj"
+
+    def autosave(self) -> Path | None:
+        """Write the project to :meth:`recovery_path` when it has unsaved edits."""
+        if not self.is_modified():
+            return None
+        proj = self.project()
+        proj.view["project_file"] = os.fspath(self.project_path) if self.project_path else None
+        proj.view["autosaved"] = QDateTime.currentDateTime().toString("yyyy-MM-dd hh:mm:ss")
+        try:
+            return save_project(self.recovery_path(), proj)
+        except OSError as exc:  # a full disk must not stop the window; the user is told
+            self.statusBar().showMessage(f"autosave failed: {exc}", 10000)
+            return None
+
+    def remove_recovery(self) -> None:
+        """Forget the autosave (after a save, or a close that asked)."""
+        self.recovery_path().unlink(missing_ok=True)
+
+    def offer_recovery(self) -> bool:
+        """On start: offer the project autosaved by a window that did not close normally.
+
+        Returns True when it was restored (the project then counts as unsaved).
+        """
+        path = self.recovery_path()
+        if not path.is_file():
+            return False
+        try:
+            proj = load_project(path)
+        except (ValueError, OSError) as exc:
+            self.statusBar().showMessage(f"the autosaved project cannot be read: {exc}", 20000)
+            path.unlink(missing_ok=True)
+            return False
+        when = proj.view.get("autosaved", "earlier")
+        origin = proj.view.get("project_file")
+        box = QMessageBox(QMessageBox.Question, "fringescan",
+                          f"fringescan did not close normally. Restore the unsaved project "
+                          f"autosaved at {when}"
+                          + (f" (edits of {Path(origin).name})" if origin else "")
+                          + (f", session {Path(proj.session).name}" if proj.session else "")
+                          + "?", QMessageBox.Yes | QMessageBox.Discard, self)
+        box.setObjectName("recovery_question")
+        box.button(QMessageBox.Yes).setText("Restore")
+        box.exec()
+        if box.standardButton(box.clickedButton()) != QMessageBox.Yes:
+            path.unlink(missing_ok=True)
+            return False
+        self.open_project(path, remember=False)
+        self.project_path = Path(origin) if origin else None
+        self._saved_state = ""  # restored edits are unsaved until the user saves them
+        self.statusBar().showMessage(f"restored the project autosaved at {when}", 20000)
+        return True
+
+    def restore_last_project(self) -> bool:
+        """Open the most recent project (on start, without a project argument)."""
+        paths = self.recent.paths()
+        if not paths:
+            return False
+        try:
+            self.open_project(paths[0])
+        except (ValueError, OSError) as exc:
+            self.statusBar().showMessage(f"the last project cannot be opened: {exc}", 20000)
+            return False
+        return True
+
+    # ----------------------------------------------------------------- help
+    def shortcuts_dialog(self) -> QDialog:
+        """Help > Keyboard shortcuts: every menu command that has a key."""
+        rows = []
+        for menu_action in self.menuBar().actions():
+            menu = menu_action.menu()
+            if menu is None:
+                continue
+            title = menu_action.text().replace("&", "")
+            for a in menu.actions():
+                if not a.shortcut().isEmpty():
+                    rows.append((a.shortcut().toString(QKeySequence.NativeText),
+                                 f"{title} > {a.text().replace('&', '')}"))
+        rows.append(("right click", "3D view: read the point's coordinates"))
+        dlg = QDialog(self)
+        dlg.setObjectName("shortcuts_dialog")
+        dlg.setWindowTitle("Keyboard shortcuts")
+        table = QTableWidget(len(rows), 2, dlg)
+        table.setHorizontalHeaderLabels(["key", "command"])
+        table.verticalHeader().hide()
+        table.setEditTriggers(QTableWidget.NoEditTriggers)
+        for r, (key, what) in enumerate(rows):
+            table.setItem(r, 0, QTableWidgetItem(key))
+            table.setItem(r, 1, QTableWidgetItem(what))
+        table.horizontalHeader().setSectionResizeMode(1, QHeaderView.Stretch)
+        table.resizeColumnToContents(0)
+        buttons = QDialogButtonBox(QDialogButtonBox.Close, parent=dlg)
+        buttons.rejected.connect(dlg.reject)
+        lay = QVBoxLayout(dlg)
+        lay.addWidget(table)
+        lay.addWidget(buttons)
+        dlg.resize(520, 480)
+        dlg.table = table
+        dlg.show()
+        return dlg
+
+    def about_dialog(self) -> QDialog:
+        """Help > About: what this is and the versions it runs with."""
+        versions = component_versions()
+        dlg = QDialog(self)
+        dlg.setObjectName("about_dialog")
+        dlg.setWindowTitle("About fringescan")
+        rows = "".join(f"<tr><td>{k}</td><td>&nbsp;{v}</td></tr>" for k, v in versions.items())
+        label = QLabel("<b>fringescan</b>: a fringe-projection 3D scanner "
+                       "(MIT licence)<br><br><table>" + rows + "</table>", dlg)
+        label.setTextInteractionFlags(Qt.TextSelectableByMouse)
+        buttons = QDialogButtonBox(QDialogButtonBox.Close, parent=dlg)
+        buttons.rejected.connect(dlg.reject)
+        lay = QVBoxLayout(dlg)
+        lay.addWidget(label)
+        lay.addWidget(buttons)
+        dlg.label = label
+        dlg.versions = versions
+        dlg.show()
+        return dlg
 
     # ----------------------------------------------------------------- session and results
     def _session_changed(self, path: str) -> None:
@@ -216,7 +583,7 @@ class MainWindow(QMainWindow):
 
     def _start_live(self, obj: str, exposure_ms: float) -> None:
         """Show the live camera image of the session panel's rig (its object and exposure)."""
-        self.tabs.setCurrentWidget(self.live)
+        self.tabs.setCurrentIndex(TAB_LIVE)
         self.live.set_rig_file(self.session_panel.rig_file())
         if self.live.is_running:
             self.live.set_object(obj)
@@ -226,6 +593,52 @@ class MainWindow(QMainWindow):
 
     def _view_processed(self, view: int, result: dict) -> None:
         self.images.set_maps(view, result.get("maps", {}))
+
+    def _draw_processed_view(self, view: int, result: dict) -> None:
+        """Draw a view's cloud as soon as Process finished it (read on a thread).
+
+        Thinned as :meth:`Viewport.show_session` will thin the whole session, so the
+        display budget holds while the views arrive; a flagged view is not drawn.
+        """
+        session = self.images.session
+        if session is None or result.get("problem") or self.viewport.plotter is None:
+            return
+        ply = next((Path(p) for p in result.get("paths", [])
+                    if Path(p).name == "points.ply"), None)
+        if ply is None or not ply.is_file():
+            return
+        from fringescan.app.viewport import DISPLAY_BUDGET
+
+        n = int(result.get("n_points") or 0) * max(len(session.views), 1)
+        every = max(1, int(np.ceil(n / DISPLAY_BUDGET)))
+        entry = next((v for v in session.views if int(v["index"]) == int(view)), {})
+        from fringescan.processing.session import SessionError
+
+        try:
+            cal = session.calibration
+            axis = (cal.turntable_axis_point, cal.turntable_axis_direction)
+        except SessionError:  # no calibration: shown in the camera frame
+            axis = (None, None)
+        reader = _CloudReader(f"view_{int(view):03d}", ply, every,
+                              float(entry.get("angle_deg", 0.0)), *axis, self)
+        reader.read.connect(self._processed_view_read)
+        reader.finished.connect(lambda r=reader: self._reader_done(r))
+        self._readers.append(reader)
+        reader.start()
+
+    def _processed_view_read(self, name: str, pts: Any, scalars: Any) -> None:
+        first = not any(n.startswith("view_") for n in self.viewport.actor_names())
+        self.viewport.show_cloud(name, pts, scalars)
+        if first:
+            self.viewport.reset_view()  # frame the first cloud; later ones join it
+        self.statusBar().showMessage(f"{name.replace('_', ' ')} processed: {len(pts)} points "
+                                     "shown", 5000)
+
+    def _reader_done(self, reader: _CloudReader) -> None:
+        if reader in self._readers:
+            self._readers.remove(reader)
+        reader.deleteLater()
+
 
     def _process_finished(self, results: dict) -> None:
         if self.session_panel.session_path:
@@ -313,11 +726,16 @@ class MainWindow(QMainWindow):
         p = save_project(path, self.project())
         self.project_path = p
         self.recent.add(p)
+        self._saved_state = self._edit_state()
+        self.remove_recovery()
         self.statusBar().showMessage(f"saved {p}", 5000)
         return p
 
-    def open_project(self, path: str | os.PathLike) -> None:
-        """Restore a project: settings, session, graph, viewport camera, open tab."""
+    def open_project(self, path: str | os.PathLike, remember: bool = True) -> None:
+        """Restore a project: settings, session, graph, viewport camera, open tab.
+
+        ``remember=False`` (a recovery file) keeps it out of the recent files.
+        """
         proj = load_project(path)
         self.session_panel.set_settings(CaptureSettings.from_dict(proj.session_settings))
         if proj.graph is not None:
@@ -340,7 +758,9 @@ class MainWindow(QMainWindow):
             self.session_panel.select_view(int(v["selected_view"]))
         self.tabs.setCurrentIndex(int(v.get("tab", 0)))
         self.project_path = Path(path)
-        self.recent.add(path)
+        if remember:
+            self.recent.add(path)
+        self._saved_state = self._edit_state()
 
     def new_project(self) -> None:
         """Forget the session; start from the built-in graph."""
@@ -351,6 +771,7 @@ class MainWindow(QMainWindow):
         self.viewport.clear()
         self.images.set_session(None)
         self.editor.new_graph(_default_graph_document())
+        self._saved_state = self._edit_state()
 
     def _open_project_dialog(self) -> None:
         name, _ = QFileDialog.getOpenFileName(self, "Open project", "",
@@ -361,15 +782,22 @@ class MainWindow(QMainWindow):
             except (ValueError, OSError) as exc:
                 QMessageBox.warning(self, "fringescan", str(exc))
 
-    def _save_project_dialog(self, ask: bool = False) -> None:
+    def _save_project_dialog(self, ask: bool = False) -> bool:
         path = self.project_path
         if path is None or ask:
             name, _ = QFileDialog.getSaveFileName(self, "Save project", "",
                                                   "fringescan projects (*.fsproj)")
             if not name:
-                return
+                return False
             path = Path(name)
-        self.save_project(path)
+            if not path.suffix:
+                path = path.with_suffix(".fsproj")
+        try:
+            self.save_project(path)
+        except OSError as exc:
+            QMessageBox.warning(self, "fringescan", f"the project could not be saved: {exc}")
+            return False
+        return True
 
     def _open_session_dialog(self) -> None:
         name = QFileDialog.getExistingDirectory(self, "Session folder")
@@ -479,9 +907,12 @@ def main(argv: list[str] | None = None) -> int:
         p = Path(args.project)
         if p.is_dir():
             win.open_session(p)
+            win.mark_saved()  # only looked at: closing need not offer to save a project
         else:
             win.open_project(p)
     win.show()
+    if not args.project and not args.exit_when_shown and not win.offer_recovery():
+        win.restore_last_project()
     if args.exit_when_shown:
         def report() -> None:
             print(f"fringescan gui: window shown {time.perf_counter() - t0:.3f} s after main()",

@@ -289,7 +289,7 @@ def _preview_main(config: dict, shared: _SharedSettings, conn: Any, stop: Any) -
             if s.angle_deg in cast:
                 cast.remove(s.angle_deg)
             else:
-                send(("status", f"ray casting the view at {s.angle_deg:g} deg"))
+                send(("status", f"ray casting the view at {s.angle_deg:g}\u00b0"))
             cast = (cast + [s.angle_deg])[-2:]
             rig.set_turntable(s.angle_deg)
             frame = rig.render(pattern, exposure_ms=s.exposure_ms)
@@ -546,7 +546,7 @@ class LivePreview(QWidget):
         self.angle = QDoubleSpinBox()
         self.angle.setRange(-360.0, 360.0)
         self.angle.setDecimals(1)
-        self.angle.setSuffix(" deg")
+        self.angle.setSuffix("\u00b0")
         self.angle.setToolTip("turntable angle (a new angle is ray cast once, ~1 s)")
         for w in (self.exposure, self.period, self.step, self.n_steps, self.angle):
             w.setKeyboardTracking(False)  # typing "40" must not render at 4 ms first
@@ -838,7 +838,7 @@ class LivePreview(QWidget):
             what = meta["pattern"] + (f" P={meta['period_px']:g} px step {meta['step']}/"
                                       f"{meta['n_steps']}" if meta["pattern"] == "fringe" else "")
             self._say(f"live: {meta['object']}, {meta['exposure_ms']:g} ms, {what}, "
-                      f"{meta['angle_deg']:g} deg (frame {meta['seq']})")
+                      f"{meta['angle_deg']:g}\u00b0 (frame {meta['seq']})")
         self.frame_shown.emit(frame)
 
     # ----------------------------------------------------------------- closing

@@ -20,6 +20,7 @@ import contextlib
 import dataclasses
 import math
 import os
+import re
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -33,6 +34,7 @@ from PySide6.QtWidgets import (
     QDoubleSpinBox,
     QFileDialog,
     QFormLayout,
+    QGridLayout,
     QHBoxLayout,
     QLabel,
     QLineEdit,
@@ -54,8 +56,11 @@ __all__ = [
     "capture_views",
     "default_graph_name",
     "frame_rate_text",
+    "frame_range_text",
     "process_views",
+    "view_reasons",
     "view_states",
+    "views_text",
 ]
 
 VIRTUAL_RIG_TEXT = "virtual rig (1280x1024 14-bit camera, 1920x1080 projector)"
@@ -64,6 +69,10 @@ NEW_RIG_TEXT = "new rig from the detected devices..."
 
 STATE_COLOURS = {"missing": "#707070", "captured": "#3a78c8", "processed": "#3aa050",
                  "flagged": "#e08a20", "busy": "#e0d040"}
+# what the ring's legend and tooltips call each state
+STATE_LABELS = {"missing": "missing frames", "captured": "captured, not processed",
+                "processed": "processed", "flagged": "flagged (see its tooltip)",
+                "busy": "working"}
 
 
 @dataclass
@@ -156,10 +165,11 @@ def default_graph_name(manifest: Mapping) -> str:
 
 
 def view_states(session_path: str | os.PathLike) -> dict[int, str]:
-    """``{view index: "missing" | "captured" | "processed"}`` of a session folder.
+    """``{view index: "missing" | "captured" | "processed" | "flagged"}`` of a session folder.
 
     A view counts as missing while any of its frames is absent, whatever its
-    manifest says (an interrupted capture).
+    manifest says (an interrupted capture); a processed view whose stored quality
+    names a problem (empty or mostly invalid) is "flagged".
     """
     from fringescan.processing.session import Session
 
@@ -169,8 +179,91 @@ def view_states(session_path: str | os.PathLike) -> dict[int, str]:
         status = v.get("status", "missing")
         if status != "missing" and s.missing_frames(v["index"]):
             status = "missing"
-        out[int(v["index"])] = status if status in ("captured", "processed") else "missing"
+        if status == "processed" and v.get("results", {}).get("quality", {}).get("problem"):
+            status = "flagged"
+        out[int(v["index"])] = (status if status in ("captured", "processed", "flagged")
+                                else "missing")
     return out
+
+
+def frame_range_text(names: list[str]) -> str:
+    """Frame file names shortened for a message: a run of frame numbers as ``first..last``.
+
+    The session's frames are named by their number first (``0013_fringe_x_P128_s01.png``).
+
+    Examples
+    --------
+    >>> frame_range_text(["0013_fringe_x_P128_s00", "0014_fringe_x_P128_s01", "0015_white"])
+    'frames 0013..0015'
+    >>> frame_range_text(["0002_black"])
+    'frame 0002_black'
+    >>> frame_range_text(["0002_a", "0007_b", "0009_c", "0011_d", "0012_e"])
+    'frames 0002_a, 0007_b, 0009_c, ... 0012_e'
+    """
+    if not names:
+        return ""
+    if len(names) == 1:
+        return f"frame {names[0]}"
+    heads = [re.match(r"(\d+)", n) for n in names]
+    if all(heads):
+        nums = [int(m.group(1)) for m in heads]
+        if all(b - a == 1 for a, b in zip(nums, nums[1:], strict=False)):
+            return f"frames {heads[0].group(1)}..{heads[-1].group(1)}"
+    return "frames " + ", ".join(names[:3]) + (f", ... {names[-1]}" if len(names) > 3 else "")
+
+
+def view_reasons(session_path: str | os.PathLike) -> dict[int, str]:
+    """Why each view is in its state, in words, with the frame counts.
+
+    ``"view 3: 12 of 24 frames missing (frames 0012..0023)"``, ``"view 5: refused - only
+    41.0 % of the lit area is valid (at least 50 % expected)"``, ``"view 2: captured, not
+    processed"`` or ``"view 0: processed - 90 % valid, ..."`` (the stored quality).
+    """
+    from fringescan.plugins.builtin import quality_text
+    from fringescan.processing.session import Session
+
+    s = Session.open(session_path)
+    states = view_states(session_path)
+    out: dict[int, str] = {}
+    for v in s.views:
+        i = int(v["index"])
+        state = states.get(i, "missing")
+        quality = v.get("results", {}).get("quality", {})
+        if state == "missing":
+            missing = [Path(p).stem for p in s.missing_frames(i)]
+            out[i] = (f"view {i}: {len(missing)} of {len(v['frames'])} frames missing "
+                      f"({frame_range_text(missing)}); Capture resumes it")
+        elif state == "flagged":
+            out[i] = f"view {i}: refused \u2014 {quality['problem']}"
+        elif state == "captured":
+            out[i] = f"view {i}: captured, not processed"
+        else:
+            figures = {k: x for k, x in quality.items() if k != "problem"}
+            out[i] = (f"view {i}: processed \u2014 {quality_text(figures)}" if figures
+                      else f"view {i}: processed")
+    return out
+
+
+def views_text(views: list[int] | tuple[int, ...]) -> str:
+    """View indices for a message, runs shortened: ``"0-4, 7, 9-11"``.
+
+    Examples
+    --------
+    >>> views_text([0, 1, 2, 3, 7, 9, 10])
+    '0-3, 7, 9-10'
+    >>> views_text([])
+    'none'
+    """
+    vs = sorted(int(v) for v in views)
+    if not vs:
+        return "none"
+    runs: list[list[int]] = [[vs[0], vs[0]]]
+    for v in vs[1:]:
+        if v == runs[-1][1] + 1:
+            runs[-1][1] = v
+        else:
+            runs.append([v, v])
+    return ", ".join(f"{a}" if a == b else f"{a}-{b}" for a, b in runs)
 
 
 def capture_views(session_path: str | os.PathLike, settings: CaptureSettings,
@@ -528,6 +621,13 @@ class ProcessWorker(QThread):
             self.failed.emit(outcome[1], None)
 
 
+def _narrow(box: QComboBox, chars: int = 14) -> None:
+    """A combo box as wide as ``chars`` characters, not as its longest item (tooltips and
+    the open list show the whole text)."""
+    box.setSizeAdjustPolicy(QComboBox.AdjustToMinimumContentsLengthWithIcon)
+    box.setMinimumContentsLength(chars)
+
+
 # --------------------------------------------------------------------------- the ring
 class ViewRing(QWidget):
     """The turntable views on a circle, coloured by state; click one to select it."""
@@ -536,7 +636,8 @@ class ViewRing(QWidget):
 
     def __init__(self, parent: QWidget | None = None) -> None:
         super().__init__(parent)
-        self.setMinimumSize(220, 220)
+        # small enough for a 1280 x 720 screen; the circle scales with the widget
+        self.setMinimumSize(150, 190)
         self.angles: dict[int, float] = {}
         self.states: dict[int, str] = {}
         self.reasons: dict[int, str] = {}
@@ -561,10 +662,15 @@ class ViewRing(QWidget):
             self.reasons.pop(view, None)
         self.update()
 
+    _LEGEND_PX = 56  # four legend rows of 13 px, drawn top left
+
+    def _circle(self) -> tuple[QPointF, float]:
+        """Centre and radius of the ring, below the legend so that neither hides the other."""
+        w, h = self.width(), self.height() - self._LEGEND_PX
+        return QPointF(w / 2, self._LEGEND_PX + h / 2), 0.38 * max(min(w, h), 40)
+
     def _centres(self) -> dict[int, QPointF]:
-        w, h = self.width(), self.height()
-        r = 0.38 * min(w, h)
-        c = QPointF(w / 2, h / 2)
+        c, r = self._circle()
         # angle 0 at the top, counter-clockwise as the turntable turns seen from above
         return {v: c + QPointF(-r * math.sin(math.radians(a)), -r * math.cos(math.radians(a)))
                 for v, a in self.angles.items()}
@@ -572,27 +678,27 @@ class ViewRing(QWidget):
     def paintEvent(self, event: Any) -> None:  # noqa: D102
         p = QPainter(self)
         p.setRenderHint(QPainter.Antialiasing)
-        w, h = self.width(), self.height()
-        r = 0.38 * min(w, h)
+        c, r = self._circle()
         p.setPen(QPen(QColor("#888888"), 1, Qt.DashLine))
-        p.drawEllipse(QPointF(w / 2, h / 2), r, r)
+        p.drawEllipse(c, r, r)
         p.setFont(QFont("Sans", 8))
         n = len(self.angles)
         rad = max(6.0, min(16.0, math.pi * r / max(n, 1) * 0.8))
-        for v, c in self._centres().items():
+        for v, at in self._centres().items():
             p.setPen(QPen(QColor("#ffd54a") if v == self.selected else QColor("#202020"),
                           3 if v == self.selected else 1))
             p.setBrush(QColor(STATE_COLOURS.get(self.states.get(v, "missing"), "#707070")))
-            p.drawEllipse(c, rad, rad)
+            p.drawEllipse(at, rad, rad)
             p.setPen(QColor("#ffffff"))
-            p.drawText(QRectF(c.x() - rad, c.y() - rad, 2 * rad, 2 * rad),
+            p.drawText(QRectF(at.x() - rad, at.y() - rad, 2 * rad, 2 * rad),
                        int(Qt.AlignCenter), str(v))
         p.setPen(QColor("#404040"))
         y = 4
         for state in ("missing", "captured", "processed", "flagged"):
             p.setBrush(QColor(STATE_COLOURS[state]))
             p.drawRect(QRectF(4, y + 2, 8, 8))
-            p.drawText(QRectF(16, y, 100, 12), int(Qt.AlignLeft | Qt.AlignVCenter), state)
+            p.drawText(QRectF(16, y, 160, 12), int(Qt.AlignLeft | Qt.AlignVCenter),
+                       STATE_LABELS[state])
             y += 13
         p.end()
 
@@ -616,9 +722,11 @@ class ViewRing(QWidget):
         if v is None:
             self.setToolTip("")
         else:
-            text = f"view {v} at {self.angles[v]:g} deg: {self.states.get(v, 'missing')}"
-            if v in self.reasons:
-                text += f"\n{self.reasons[v]}"
+            state = STATE_LABELS.get(self.states.get(v, "missing"), "missing")
+            text = f"view {v} at {self.angles[v]:g}\u00b0: {state}"
+            reason = self.reasons.get(v, "")
+            if reason:  # the reason names the view too: say it once
+                text += "\n" + re.sub(rf"^view {v}: ", "", reason)
             self.setToolTip(text)
 
 
@@ -667,6 +775,8 @@ class SessionPanel(QWidget):
         self.graph_provider: Callable[[], Any] | None = None
         self._worker: ProcessWorker | None = None
         self._kind = ""
+        self._processing: list[int] | None = None  # the views the running process was given
+        self._pending_note = ""  # what the running process leaves out, said when it ends
         self.last_result: Any = None
         self.last_message = ""
 
@@ -678,6 +788,8 @@ class SessionPanel(QWidget):
                                "turntable (README: Scanning with your own hardware)")
         self._device_index = 0
         self.device.activated.connect(self._device_chosen)
+        for box in (self.device,):
+            _narrow(box)
         self.object = QComboBox()
         self.object.addItems(available_meshes())
         self.object.setEditable(True)
@@ -686,12 +798,15 @@ class SessionPanel(QWidget):
         self.protocol = QComboBox()
         self.protocol.addItems(list(PROTOCOLS))
         self.protocol.setCurrentText("demo")
+        _narrow(self.object)
+        _narrow(self.protocol)
         self.protocol_info = QLabel("")
         self.protocol_info.setWordWrap(True)
         self.bits = QSpinBox()
         self.bits.setRange(1, 14)
         self.bits.setToolTip("projector bit depth: each bit halves the frame rate (Table 4.1)")
         self.rate = QLabel("")
+        self.rate.setWordWrap(True)  # no width forced on the panel by one long line
         self.exposure = exposure_spin_box("longer saturates (see the histogram)")
         self.n_views = QSpinBox()
         self.n_views.setRange(1, 360)
@@ -699,7 +814,7 @@ class SessionPanel(QWidget):
         self.step = QDoubleSpinBox()
         self.step.setRange(0.0, 360.0)
         self.step.setValue(30.0)
-        self.step.setSuffix(" deg")
+        self.step.setSuffix("\u00b0")
         self.step.setToolTip("turntable rotation between views (the thesis: 30 degrees)")
         self.folder = QLineEdit()
         self.folder.setPlaceholderText("session folder")
@@ -756,17 +871,15 @@ class SessionPanel(QWidget):
         row.addWidget(self.folder)
         row.addWidget(browse)
         form.addRow("session", row)
-        buttons = QHBoxLayout()
-        for b in (self.capture_button, self.process_button, self.rescan_button):
-            buttons.addWidget(b)
-        buttons2 = QHBoxLayout()
-        for b in (self.live_button, self.model_button, self.cancel_button):
-            buttons2.addWidget(b)
+        # two columns: the panel stays narrow enough for a 1280 px screen beside the 3D view
+        buttons = QGridLayout()
+        for k, b in enumerate((self.capture_button, self.process_button, self.rescan_button,
+                               self.model_button, self.live_button, self.cancel_button)):
+            buttons.addWidget(b, k // 2, k % 2)
         lay = QVBoxLayout(self)
         lay.addLayout(form)
         lay.addWidget(self.ring, 1)
         lay.addLayout(buttons)
-        lay.addLayout(buttons2)
         lay.addWidget(self.progress)
         lay.addWidget(self.status)
 
@@ -785,7 +898,8 @@ class SessionPanel(QWidget):
         if p is None:
             return
         periods = ", ".join(f"{x:g}" for x in p.periods_px)
-        self.protocol_info.setText(f"{p.n_frames} frames: {p.n_steps} steps at [{periods}] px"
+        self.protocol_info.setText(f"{p.n_frames} frames: {p.n_steps} steps at periods "
+                                   f"{periods} px"
                                    + (f", {p.gray_bits} Gray bits" if p.gray_bits else "")
                                    + (" (single-frame FFT)" if p.method == "fft" else ""))
         self.bits.setValue(p.bit_depth)
@@ -892,6 +1006,7 @@ class SessionPanel(QWidget):
         self.folder.setText(self.session_path)
         self.ring.set_views({int(v["index"]): float(v["angle_deg"]) for v in s.views},
                             view_states(path))
+        self.ring.reasons = view_reasons(path)
         proto = s.manifest.get("protocol", {}).get("name")
         if proto:
             self.protocol.setCurrentText(proto)
@@ -952,7 +1067,9 @@ class SessionPanel(QWidget):
             angles = {i: i * settings.step_deg for i in range(settings.views)}
             self.ring.set_views(angles, {})
         self.session_path = path
-        self._say("capturing..." if not rescan else f"rescanning view(s) {views}...")
+        self._say("capturing..." if not rescan
+                  else f"rescanning view{'s' if len(views or []) != 1 else ''} "
+                       f"{views_text(views or [])}...")
         return self._start("capture", {"session_path": path, "settings": settings,
                                        "views": views, "rescan": rescan})
 
@@ -965,18 +1082,46 @@ class SessionPanel(QWidget):
         self.ring.set_state(view, "missing")
         return self.capture(views=[view], rescan=True)
 
-    def process(self, views: list[int] | None = None) -> bool:
-        """Process captured views on a worker thread with the editor's graph or the built-in one."""
+    def process(self, views: list[int] | None = None, redo: bool = False) -> bool:
+        """Process captured views in the worker process with the editor's graph or the built-in one.
+
+        Processing resumes where it stopped: by default only the captured views
+        that are not processed yet are processed (a finished view has its
+        ``view_NNN/results/points.ply`` on disk and stays as it is); ``redo=True``
+        processes every captured view again. Views with missing frames are left
+        out and named with their frame counts (:func:`view_reasons`).
+        """
         path = self._folder()
         if path is None:
             return False
+        if views is None and (Path(path) / "session.json").is_file():
+            states = view_states(path)
+            todo = [v for v, st in sorted(states.items())
+                    if st == "captured" or (redo and st in ("processed", "flagged"))]
+            missing = [v for v, st in sorted(states.items()) if st == "missing"]
+            reasons = view_reasons(path)
+            for v in missing:
+                self.ring.set_state(v, "missing", reasons[v])
+            skipped = ("; left out: " + "; ".join(reasons[v] for v in missing)) if missing else ""
+            if not todo:
+                done = [v for v, st in states.items() if st in ("processed", "flagged")]
+                self._say(("every captured view is processed already (Process again "
+                           "redoes them)" if done else "no captured view to process")
+                          + skipped, error=not done)
+                return False
+            views = todo
+            self._pending_note = skipped
+        else:
+            self._pending_note = ""
         graph = None
         if self.graph_provider is not None:
             g = self.graph_provider()
             if g is not None and any(g.node_type(n) == "source.session_view"
                                      for n in g.node_ids):
                 graph = g
-        self._say("processing...")
+        self._processing = list(views) if views is not None else None
+        self._say(f"processing views {views_text(views)}..." if views is not None
+                  else "processing...")
         return self._start("process", {"session_path": path, "views": views,
                                        "graph": None if graph is None else graph.to_dict()})
 
@@ -1059,7 +1204,8 @@ class SessionPanel(QWidget):
     def _on_done(self, result: Any) -> None:
         self.last_result = result
         if self._kind == "capture":
-            self._say(f"captured views {result}")
+            self._say(f"captured views {views_text(result)}" if result
+                      else "every view was captured already")
             if self.session_path:
                 self.open_session(self.session_path)
             self.capture_finished.emit(result)
@@ -1072,17 +1218,20 @@ class SessionPanel(QWidget):
                 if d["rescan"]:
                     self.ring.set_state(int(v), "flagged", f"registration: {d['reason']}")
             m = result["mesh"]
-            text = (f"model: {m['triangles']} triangles, watertight {m['watertight']}, "
-                    f"area {m['area_mm2']:.0f} mm^2, volume {m['volume_mm3'] / 1000:.0f} cm^3")
+            text = (f"model: {m['triangles']} triangles, "
+                    + ("watertight" if m["watertight"] else "not watertight (holes)")
+                    + f", area {m['area_mm2']:.0f} mm\u00b2, "
+                    f"volume {m['volume_mm3'] / 1000:.0f} cm\u00b3")
             if reg.get("loop_closure_deg") is not None:
-                text += (f"; loop closure {reg['loop_closure_deg']:.3f} deg / "
+                text += (f"; loop closure {reg['loop_closure_deg']:.3f}\u00b0 / "
                          f"{reg['loop_closure_mm']:.3f} mm")
             if result["rescan"]:
-                text += f"; rescan views {result['rescan']}"
+                text += f"; rescan views {views_text(result['rescan'])}"
             self._say(text)
             self.model_finished.emit(result)
         else:
-            self._say(f"processed views {sorted(result)}")
+            self._say((f"processed views {views_text(sorted(result))}" if result
+                       else "nothing to process") + self._pending_note)
             self.process_finished.emit(result)
 
     def _on_failed(self, message: str) -> None:
@@ -1092,12 +1241,21 @@ class SessionPanel(QWidget):
             m = re.search(r"view (\d+):", self.last_progress_message)
             if m and "cancelled" not in message:
                 self.ring.set_state(int(m.group(1)), "flagged", message)
-        self._say(message, error=True)
+        shown = message
         if self.session_path and (Path(self.session_path) / "session.json").is_file():
+            # the disk says what is finished: those views stay (and stay shown), the rest
+            # say why they are not processed
             states = view_states(self.session_path)
+            reasons = view_reasons(self.session_path)
             for v, s in states.items():
-                if self.ring.states.get(v) != "flagged":
-                    self.ring.set_state(v, s)
+                if self.ring.states.get(v) != "flagged" or s == "flagged":
+                    self.ring.set_state(v, s, reasons.get(v, ""))
+            if self._kind == "process" and message == "process cancelled":
+                done = [v for v in (self._processing or []) if states.get(v) == "processed"]
+                left = [v for v in (self._processing or []) if states.get(v) == "captured"]
+                shown = (f"processing cancelled: views {views_text(done)} processed, "
+                         f"{views_text(left)} not processed (Process resumes with them)")
+        self._say(shown, error=True)
         self.work_failed.emit(message)
 
     def _on_thread_finished(self) -> None:

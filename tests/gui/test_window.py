@@ -452,7 +452,9 @@ def test_viewport_shows_meshes_with_scalars_and_texture(window, shots):
     sphere["deviation"] = 0.05 * np.asarray(sphere.points)[:, 1] / 50.0
     vp.show_mesh(sphere, name="deviation_mesh", scalars="deviation")
     assert "deviation_mesh" in vp.plotter.renderer.actors
-    assert "deviation (mm)" in vp.plotter.scalar_bars
+    from fringescan.app.viewport import scale_bar_title
+
+    assert scale_bar_title("deviation", "mm") in vp.plotter.scalar_bars  # on two lines
     with pytest.raises(ValueError, match="no array 'uncertainty'"):
         vp.show_mesh(sphere, name="x", scalars="uncertainty")
 
@@ -495,7 +497,10 @@ def test_hidden_clouds_stay_hidden_when_restyled(window):
     vp.show_clouds.setChecked(True)
     actors = vp.plotter.renderer.actors
     assert all(actors[f"view_{k:03d}"].GetVisibility() for k in range(2))
-    assert list(bars.keys()) == ["z (mm)"] and bars["z (mm)"].GetVisibility()
+    from fringescan.app.viewport import scale_bar_title
+
+    title = scale_bar_title("z", "mm")
+    assert list(bars.keys()) == [title] and bars[title].GetVisibility()
 
 def test_gui_subcommand_and_project_refusals(tmp_path):
     import argparse
