@@ -294,7 +294,7 @@ class EditTools(QWidget):
             return
         old = getattr(self, "_lasso_actor", None)
         if old is not None:
-            p.renderer.RemoveActor2D(old)
+            p.renderer.RemoveViewProp(old)
             self._lasso_actor = None
         if pts and len(pts) > 1:
             ratio = p.interactor.devicePixelRatioF()

@@ -55,17 +55,18 @@ from PySide6.QtWidgets import (
     QWidget,
 )
 
+from fringescan.app.edit_tools import EditTools
 from fringescan.app.graph_editor import GraphEditor
 from fringescan.app.image_views import ImageViews
 from fringescan.app.live_preview import LivePreview
 from fringescan.app.project import Project, RecentFiles, load_project, save_project
 from fringescan.app.section_view import SectionTool
 from fringescan.app.session_panel import CaptureSettings, SessionPanel
-from fringescan.app.viewport import Viewport
+from fringescan.app.viewport import STANDARD_VIEWS, VIEW_KEYS, Viewport
 
 __all__ = ["AUTOSAVE_MS", "SHORTCUTS", "MainWindow", "component_versions", "main"]
 
-TAB_VIEWPORT, TAB_IMAGES, TAB_GRAPH, TAB_LIVE = 0, 1, 2, 3
+TAB_VIEWPORT, TAB_IMAGES, TAB_GRAPH, TAB_LIVE, TAB_LIVE3D = 0, 1, 2, 3, 4
 
 # The window's own keys. Function keys for the work, so that the digits 1-7 and the
 # numeric keypad stay free for the 3D view's standard views, and no plain letter is
@@ -192,6 +193,11 @@ class MainWindow(QMainWindow):
         self.section_tool = SectionTool(self.viewport)
         self.section_dock = self._dock("Cutting plane", "section_dock", self.section_tool,
                                        Qt.RightDockWidgetArea)
+        self.edit_tools = EditTools(self.viewport)
+        self.edit_dock = self._dock("Edit and measure", "edit_dock", self.edit_tools,
+                                    Qt.RightDockWidgetArea)
+        self.tabifyDockWidget(self.section_dock, self.edit_dock)
+        self.section_dock.raise_()
         self.images = ImageViews()
         self.editor = GraphEditor(registry=registry, document=_default_graph_document())
         self.live = LivePreview()
@@ -199,7 +205,11 @@ class MainWindow(QMainWindow):
         self.tabs.addTab(self.viewport, "3D view")
         self.tabs.addTab(_scrolled(self.images), "Images")
         self.tabs.addTab(self.editor, "Processing graph")
-        self.tabs.addTab(_scrolled(self.live), "Live")  # last: projects keep their tab indices
+        self.tabs.addTab(_scrolled(self.live), "Live")  # appended: projects keep tab indices
+        from fringescan.app.live_tab import LiveTab
+
+        self.live3d = LiveTab(self)
+        self.tabs.addTab(self.live3d, "Live 3D")
         self.setCentralWidget(self.tabs)
         self.session_panel.live_requested.connect(self._start_live)
         # the preview never competes with a capture or a stitch for the CPU
@@ -218,6 +228,8 @@ class MainWindow(QMainWindow):
         self.session_panel.work_failed.connect(lambda m: self.statusBar().showMessage(m, 10000))
         self.editor.run_finished.connect(self._graph_run_finished)
         self.viewport.picked.connect(lambda p, text: self.statusBar().showMessage(text))
+        self.edit_tools.measured.connect(lambda text: self.statusBar().showMessage(text, 20000))
+        self.session_panel.export_finished.connect(self._export_finished)
         self.session_panel.view_processed.connect(self._draw_processed_view)
         self._readers: list[_CloudReader] = []
         self._build_menus()
@@ -329,11 +341,14 @@ class MainWindow(QMainWindow):
                      lambda: self._choose_device("new"))
         self._action(r, "Calibration capture...", self.calibration_capture_dialog)
         v = self.menuBar().addMenu("&View")
-        for name in ("camera", "top", "side", "isometric"):
-            self._action(v, f"Look from {name}", lambda n=name: self.viewport.set_standard_view(n))
-        self._action(v, "Reset view", self.viewport.reset_view)
+        # The keys (1-7, r) belong to the 3D view (Viewport.eventFilter): shown after a tab,
+        # not bound here, so typing digits in a spin box never turns the view.
+        for i, name in enumerate(STANDARD_VIEWS):
+            self._action(v, f"Look from the {name}\t{i + 1}",
+                         lambda n=name: self.viewport.set_standard_view(n))
+        self._action(v, "Reset view\tR", self.viewport.reset_view)
         v.addSeparator()
-        for dock in (self.session_dock, self.section_dock):
+        for dock in (self.session_dock, self.section_dock, self.edit_dock):
             v.addAction(dock.toggleViewAction())  # a closed dock comes back from here
         h = self.menuBar().addMenu("&Help")
         self._work_action(h, "shortcuts", "Keyboard shortcuts", self.shortcuts_dialog)
@@ -364,6 +379,8 @@ class MainWindow(QMainWindow):
         self.session_panel.cancel()
         self.editor.cancel()
         self.live.stop()
+        self.live3d.stop()
+        self.live3d.wait(5000)
         for reader in list(self._readers):  # one PLY read each: short
             reader.wait(10000)
         self.session_panel.wait(20000)
@@ -513,7 +530,12 @@ class MainWindow(QMainWindow):
                 if not a.shortcut().isEmpty():
                     rows.append((a.shortcut().toString(QKeySequence.NativeText),
                                  f"{title} > {a.text().replace('&', '')}"))
-        rows.append(("right click", "3D view: read the point's coordinates"))
+        rows.append(("right click", "3D view: read the point's coordinates (with Marker on: "
+                                    "place a marker)"))
+        for key, what in VIEW_KEYS.items():
+            rows.append((key.upper(), f"3D view: {what}"))
+        rows.append(("left drag", "3D view: rotate (with Lasso erase on: draw the lasso)"))
+        rows.append(("wheel / middle drag", "3D view: zoom / pan"))
         dlg = QDialog(self)
         dlg.setObjectName("shortcuts_dialog")
         dlg.setWindowTitle("Keyboard shortcuts")
@@ -559,6 +581,7 @@ class MainWindow(QMainWindow):
     # ----------------------------------------------------------------- session and results
     def _session_changed(self, path: str) -> None:
         self.images.set_session(path)
+        self.edit_tools.set_session(path)
         self.setWindowTitle(f"fringescan - {Path(path).name}")
         if self.viewport.plotter is None:  # the viewport starts after the window shows
             QTimer.singleShot(200, lambda: self._show_results(path))
@@ -675,14 +698,18 @@ class MainWindow(QMainWindow):
                 for k in ("intensity", "modulation") if cloud.get(k) is not None}
         pts = pts[ok][::every]
         session = self.images.session
-        view = self.session_panel.selected_view()
-        if session is not None and view is not None:
+        # Placed by the angle of the view the graph read (its source node's frames), never by
+        # the ring's selection: a graph run on view 3 with view 0 selected drew a ghost head.
+        frames = next((o["frames"] for o in results.values()
+                       if isinstance(o.get("frames"), dict) and "angle_deg" in o["frames"]),
+                      None)
+        if session is not None and frames is not None:
             from fringescan.app.viewport import cloud_in_object_frame
 
             cal = session.calibration
             if cal.turntable_axis_point is not None:
-                angle = float(session._view(view).get("angle_deg", 0.0))
-                pts = cloud_in_object_frame(pts, angle, cal.turntable_axis_point,
+                pts = cloud_in_object_frame(pts, float(frames["angle_deg"] or 0.0),
+                                            cal.turntable_axis_point,
                                             cal.turntable_axis_direction)
         self.viewport.show_cloud("graph_result", pts, scal)
         self.statusBar().showMessage(f"graph result: {int(ok.sum())} points"
@@ -702,6 +729,8 @@ class MainWindow(QMainWindow):
                 out[n] = {"path": os.fspath(path)}
                 if not g.params(n).get("reference"):
                     out[n]["view"] = int(view)
+            elif g.node_type(n) == "session.views" and not g.params(n).get("path"):
+                out[n] = {"path": os.fspath(path)}  # the whole session: every view
         return out
 
     def open_session(self, path: str | os.PathLike) -> None:
@@ -863,8 +892,20 @@ class MainWindow(QMainWindow):
         if fmt not in ("stl", "ply", "obj", "glb", "step", "stp"):
             fmt = chosen.split("*.")[-1].rstrip(")")
             name = f"{name}.{fmt}"
-        self.session_panel.export_mesh(name, fmt, texture_px=2048 if fmt in ("obj", "glb")
-                                       else 0)
+        fmt = "step" if fmt == "stp" else fmt
+        from fringescan.app.export_dialog import ExportOptions
+
+        dlg = ExportOptions(path, fmt, self)  # what will be written: triangles, frame, units
+        if not dlg.exec():
+            return
+        o = dlg.options()
+        self.session_panel.export_mesh(name, fmt, texture_px=o["texture_px"],
+                                       triangles=o["triangles"], frame=o["frame"])
+
+    def _export_finished(self, files: Any) -> None:
+        from fringescan.app.export_dialog import export_result_text
+
+        self.statusBar().showMessage(export_result_text(list(files or [])), 30000)
 
     def _export_dialog(self) -> None:
         folder = QFileDialog.getExistingDirectory(self, "Export into folder")

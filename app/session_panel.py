@@ -1142,11 +1142,14 @@ class SessionPanel(QWidget):
                                                  "texture_size_px": int(texture_px)}})
 
     def export_mesh(self, output: str | os.PathLike, fmt: str | None = None,
-                    texture_px: int = 0) -> bool:
+                    texture_px: int = 0, triangles: int | None = None,
+                    frame: str = "object") -> bool:
         """Export the session's mesh (``model/mesh.ply``) on a worker, as ``fringescan export``.
 
         ``fmt`` defaults to the suffix of ``output`` (stl, ply, obj, glb, step);
-        ``texture_px`` > 0 bakes a texture atlas (OBJ and GLB).
+        ``texture_px`` > 0 bakes a texture atlas (OBJ and GLB); ``triangles``
+        the resolution (None: the format's default, 0: every triangle);
+        ``frame`` "object" or "camera".
         """
         path = self._folder()
         if path is None:
@@ -1154,9 +1157,11 @@ class SessionPanel(QWidget):
         fmt = (fmt or Path(output).suffix.lstrip(".")).lower()
         fmt = "step" if fmt == "stp" else fmt
         self._say(f"exporting {Path(output).name}...")
-        return self._start("export", {"session_path": path, "fmt": fmt,
-                                      "output": os.fspath(output),
-                                      "texture_size_px": int(texture_px)})
+        job = {"session_path": path, "fmt": fmt, "output": os.fspath(output),
+               "texture_size_px": int(texture_px), "frame": frame}
+        if triangles is not None:
+            job["triangles"] = int(triangles) or "full"
+        return self._start("export", job)
 
     def _work_buttons(self) -> tuple:
         return (self.capture_button, self.process_button, self.rescan_button,

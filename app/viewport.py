@@ -59,6 +59,9 @@ _EYES = {"front": ((0.0, 0.0, -1.6), (0.0, -1.0, 0.0)), "back": ((0.0, 0.0, 1.6)
 VIEW_KEYS = {**{str(i + 1): f"look from the {v}" for i, v in enumerate(STANDARD_VIEWS)},
              "r": "reset the view (fit everything)"}
 
+# Filled (not measured) surface: the colour the OBJ/GLB exports give its material too.
+FILLED_COLOUR = "#fa8072"
+
 SCALAR_UNITS = {"z": "mm", "depth": "mm", "deviation": "mm", "uncertainty": "mm",
                 "height": "mm", "intensity": "counts", "modulation": "counts"}
 
@@ -490,7 +493,18 @@ class Viewport(QWidget):
                            np.hstack([np.full((len(tri), 1), 3), tri]).ravel())
         mesh.active_texture_coordinates = np.asarray(arrays["uvs"], dtype=np.float32)
         self.show_mesh(mesh, name=name, texture=image, render=False)
-        self.info.setText(self.model_note(len(tri)))
+        note = self.model_note(len(tri))
+        filled = arrays.get("triangle_filled")
+        self.remove(f"{name}_filled", render=False)
+        if filled is not None and np.any(filled):
+            # surface no view measured (Poisson's closure, filled holes): drawn over the
+            # texture in one colour, so nobody takes it for measured shape
+            sub = mesh.extract_cells(np.flatnonzero(np.asarray(filled, bool))).extract_surface()
+            self.show_mesh(sub, name=f"{name}_filled", render=False)
+            self._mesh_style[f"{name}_filled"]["color"] = FILLED_COLOUR
+            self._draw(f"{name}_filled", render=False)
+            note += f"; {int(np.sum(filled)):,} filled (not measured) triangles in salmon"
+        self.info.setText(note)
         # the first frame of the new mesh (texture and vertex upload) in the next turn of the
         # event loop, so that neither turn holds the window for long
         QTimer.singleShot(0, lambda: self._model_drawn(name))
@@ -601,7 +615,9 @@ class Viewport(QWidget):
                               "title": scale_bar_title(st["scalars"], st["unit"])},
                           clim=st.get("clim"))
             else:
-                kw["color"] = "#d8c8a8"
+                kw["color"] = st.get("color", "#d8c8a8")
+                if "color" in st:
+                    kw["opacity"] = 0.85
             self._add_quietly(data, kw)
         if render:
             p.render()
@@ -900,7 +916,8 @@ class _MeshLoader(QThread):
         import cv2
 
         with np.load(self._path) as d:
-            arrays = {k: d[k] for k in ("vertices", "triangles", "uvs")}
+            arrays = {k: d[k] for k in ("vertices", "triangles", "uvs", "triangle_filled")
+                      if k in d.files}
         png = self._path.with_suffix(".png")
         image = cv2.imread(os.fspath(png), cv2.IMREAD_COLOR)[:, :, ::-1].copy()
         self.loaded.emit(arrays, image)

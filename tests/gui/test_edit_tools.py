@@ -185,3 +185,59 @@ def test_vtk_surprise_keys_are_off_and_view_keys_work(scene, qtbot):
     assert actor.GetProperty().GetRepresentation() != 1  # 1 = VTK_WIREFRAME
     qtbot.keyClick(widget, "e")  # VTK: exit the interactor
     assert vp.plotter is not None and widget.isVisible()
+
+
+def test_export_options_say_what_will_be_written(qtbot, tmp_path):
+    import json
+
+    from fringescan.app.export_dialog import ExportOptions, export_result_text
+
+    (tmp_path / "model").mkdir()
+    (tmp_path / "model" / "mesh.json").write_text(json.dumps(
+        {"triangles": 331000, "filled_area_mm2": 1234.0, "filled_share": 0.042}))
+    dlg = ExportOptions(tmp_path, "step")
+    qtbot.addWidget(dlg)
+    assert dlg.options() == {"triangles": 20000, "frame": "object", "texture_px": 0}
+    text = dlg.summary.text()
+    assert "331,000 triangles" in text and "20,000 (decimated)" in text
+    assert "+Z along the turntable axis" in text and "units: mm" in text
+    assert "1,234 mm² (4.2% of the surface)" in text
+    dlg.triangles.setValue(0)  # "all"
+    dlg.frame.setCurrentIndex(1)
+    assert "all of them" in dlg.summary.text() and "camera frame" in dlg.summary.text()
+    glb = ExportOptions(tmp_path, "glb")
+    qtbot.addWidget(glb)
+    assert glb.options()["texture_px"] == 2048 and "metres, +Y up" in glb.summary.text()
+    side = tmp_path / "mesh.step.json"
+    side.write_text(json.dumps({"extra": {
+        "resolution": {"triangles_in_mesh": 331000, "triangles_written": 20000},
+        "frame": {"name": "object"},
+        "step_check": {"solids": 2, "volume_mm3": 10.0, "mesh_volume_mm3": 10.0}}}))
+    line = export_result_text([str(tmp_path / "mesh.step"), str(side)])
+    assert "20,000 of 331,000 triangles, object frame" in line and "2 solid(s)" in line
+
+
+def test_filled_surface_is_drawn_apart_and_the_lighter_copy_is_said(scene, qtbot, tmp_path):
+    import json
+
+    import cv2
+
+    from fringescan.processing.model import model_paths
+
+    _, vp, *_ = scene
+    s = tmp_path / "session"
+    paths = model_paths(s)
+    paths["textured"].parent.mkdir(parents=True)
+    v = np.array([[0, 0, 1000], [10, 0, 1000], [0, 10, 1000], [10, 10, 1000]], np.float32)
+    t = np.array([[0, 1, 2], [1, 3, 2]], np.int32)
+    np.savez(paths["textured"].with_suffix(".npz"), vertices=v, triangles=t,
+             uvs=np.zeros((4, 2), np.float32), triangle_filled=np.array([False, True]))
+    cv2.imwrite(str(paths["textured"].with_suffix(".png")), np.full((4, 4, 3), 128, np.uint8))
+    paths["mesh_info"].write_text(json.dumps({"triangles": 331000}))
+    with qtbot.waitSignal(vp.model_shown, timeout=10000):
+        assert vp.show_model(s)
+    assert "model_filled" in vp.actor_names()
+    assert vp.dataset("model_filled").n_cells == 1
+    text = vp.info.text()
+    assert "2 triangles" in text and "Export writes the full mesh, 331,000 triangles" in text
+    assert "1 filled (not measured) triangles" in text

@@ -251,8 +251,11 @@ def test_help_shortcuts_and_about(window):
     assert rows["Session > Process"] == "F6"
     assert rows["Session > Stitch + mesh"] == "F7"
     assert rows["Help > Keyboard shortcuts"] == "F1"
-    # the digits stay free for the 3D view's standard views
-    assert not any(k.isdigit() for k in rows.values())
+    # the digits are the 3D view's standard views only (no menu command is bound to one)
+    assert all(what.startswith("3D view:") for what, k in rows.items() if k.isdigit())
+    assert rows["3D view: look from the top"] == "5"
+    assert window.work_actions and all(not a.shortcut().toString().isdigit()
+                                       for a in window.work_actions.values())
     about = window.about_dialog()
     assert list(about.versions) == ["fringescan", "Python", "Qt", "VTK", "Open3D", "OpenCV",
                                     "numpy"]
