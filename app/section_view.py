@@ -85,7 +85,7 @@ class ProfilePlot(QWidget):
         self.points = np.zeros((0, 2))
         self.note = ""
         self.title = "section profile"
-        self.setMinimumSize(300, 260)
+        self.setMinimumSize(200, 160)  # the tool's dock scrolls; the plot may be small
 
     def set_profile(self, lines: Sequence[np.ndarray], points: np.ndarray,
                     note: str = "") -> None:
@@ -138,7 +138,9 @@ class ProfilePlot(QWidget):
         left, right, top, bottom = self.margins
         rect = QRectF(left, top, self.width() - left - right, self.height() - top - bottom)
         p.setPen(QColor("#000000"))
-        p.drawText(QRectF(0, 2, self.width(), top - 4), int(Qt.AlignCenter), self.title)
+        title = p.fontMetrics().elidedText(self.title, Qt.ElideRight, max(int(self.width()) - 4,
+                                                                        20))
+        p.drawText(QRectF(0, 2, self.width(), top - 4), int(Qt.AlignCenter), title)
         p.drawText(QRectF(left, self.height() - 15, rect.width(), 14), int(Qt.AlignCenter),
                    "u (mm)")
         p.save()

@@ -357,8 +357,10 @@ class Viewport(QWidget):
                      block: bool = False) -> list[str]:
         """Show the ``results/points.ply`` of every processed view of a session.
 
-        Clouds are placed by the turntable (module docstring) when the
-        calibration has its axis. At most ``budget`` points are drawn in all
+        Clouds are placed by the registration's poses once the session is
+        stitched (where the mesh and the edits put them), else by the
+        turntable (module docstring) when the calibration has its axis. At
+        most ``budget`` points are drawn in all
         (every n-th point of each view, the same n for all): a software-rendered
         frame of 200k points takes about 60 ms, of a million 0.3 s. The files
         are read and thinned on a worker thread and handed to VTK one view per
@@ -370,13 +372,15 @@ class Viewport(QWidget):
 
         s = Session.open(session_path)
         calib = s.calibration
+        poses = _registered_poses(session_path)
         jobs = []
         for v in s.views:
             ply = s.results_dir(v["index"]) / "points.ply"
             if ply.is_file():
                 jobs.append(_ViewJob(f"view_{int(v['index']):03d}", ply,
-                                     float(v.get("angle_deg", 0.0)),
-                                     calib.turntable_axis_point, calib.turntable_axis_direction))
+                                     float(v.get("angle_deg") or 0.0),
+                                     calib.turntable_axis_point, calib.turntable_axis_direction,
+                                     pose=poses.get(int(v["index"]))))
         total = sum(_ply_vertex_count(j.path) for j in jobs)
         every = max(1, int(np.ceil(total / max(int(budget), 1))))
         for j in jobs:
@@ -854,6 +858,32 @@ class _ViewJob:
     axis_point: Any = None
     axis_direction: Any = None
     every: int = 1
+    pose: Any = None  # (4, 4) view -> model frame from the registration (takes precedence)
+
+
+def _registered_poses(session_path: str | os.PathLike) -> dict[int, np.ndarray]:
+    """View -> model-frame poses of the views the registration merged (``{}`` before a stitch).
+
+    Views placed by these are where the mesh and the edits (``model/edits.json``) put
+    them; without a registration the turntable prior places them.
+    """
+    import json
+
+    from fringescan.processing.model import model_paths
+
+    path = model_paths(session_path)["registration"]
+    try:
+        doc = json.loads(path.read_text(encoding="utf-8"))
+        views, poses = doc["views"], doc["poses"]
+        merged = [d.get("merged", True) for d in doc.get("diagnostics", [{}] * len(views))]
+    except (OSError, ValueError, KeyError, TypeError):
+        return {}
+    out = {}
+    for v, T, ok in zip(views, poses, merged, strict=False):
+        T = np.asarray(T, dtype=np.float64)
+        if ok and T.shape == (4, 4) and np.all(np.isfinite(T)):
+            out[int(v)] = T
+    return out
 
 
 def _ply_vertex_count(path: str | os.PathLike) -> int:
@@ -876,7 +906,10 @@ def _load_view(job: _ViewJob) -> tuple[str, np.ndarray, dict]:
     ply = read_ply(job.path)
     k = max(int(job.every), 1)
     pts = np.stack([ply["x"][::k], ply["y"][::k], ply["z"][::k]], axis=1).astype(np.float64)
-    if job.axis_point is not None and job.axis_direction is not None:
+    if job.pose is not None:
+        T = np.asarray(job.pose, dtype=np.float64).reshape(4, 4)
+        pts = pts @ T[:3, :3].T + T[:3, 3]
+    elif job.axis_point is not None and job.axis_direction is not None:
         pts = cloud_in_object_frame(pts, job.angle_deg, job.axis_point, job.axis_direction)
     skip = {"x", "y", "z", "nx", "ny", "nz", "row", "col", "red", "green", "blue"}
     scalars = {key: val[::k] for key, val in ply.items() if key not in skip}

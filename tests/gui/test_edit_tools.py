@@ -241,3 +241,26 @@ def test_filled_surface_is_drawn_apart_and_the_lighter_copy_is_said(scene, qtbot
     text = vp.info.text()
     assert "2 triangles" in text and "Export writes the full mesh, 331,000 triangles" in text
     assert "1 filled (not measured) triangles" in text
+
+
+def test_views_are_placed_by_the_registration_once_stitched(tmp_path):
+    import json
+
+    from fringescan.app.viewport import _load_view, _registered_poses, _ViewJob
+    from fringescan.processing.session import write_ply
+
+    assert _registered_poses(tmp_path) == {}  # not stitched: the turntable prior places them
+    T = np.eye(4)
+    T[:3, 3] = [5.0, -2.0, 1.0]
+    (tmp_path / "model").mkdir()
+    (tmp_path / "model" / "registration.json").write_text(json.dumps(
+        {"views": [0, 3], "poses": [np.eye(4).tolist(), T.tolist()],
+         "diagnostics": [{"merged": True}, {"merged": True}]}))
+    poses = _registered_poses(tmp_path)
+    assert sorted(poses) == [0, 3] and np.allclose(poses[3], T)
+    ply = tmp_path / "p.ply"
+    write_ply(ply, np.array([[1.0, 2.0, 1000.0]]))
+    # the pose wins over the turntable axis and angle
+    _, pts, _ = _load_view(_ViewJob("view_003", ply, 90.0, np.zeros(3), np.array([0, -1.0, 0]),
+                                    pose=poses[3]))
+    assert np.allclose(pts, [[6.0, 0.0, 1001.0]])
