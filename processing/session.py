@@ -15,6 +15,36 @@ Frames are written atomically (a temporary file renamed into place), so a
 capture killed half-way leaves every finished frame readable; the manifest lists
 the planned frames up front, and :meth:`Session.missing_frames` says exactly
 what is absent.
+
+Views, passes and priors (the manifest keys registration reads, all optional):
+
+- ``angle_deg``: the turntable angle of a view, degrees; ``null`` or absent
+  for a view off the turntable.
+- ``pass``: the turntable pass the view belongs to (0, 1, ...; default 0). A
+  pass is one way the object stood on the table (upright, tilted, turned
+  over): the angles relate the views of one pass only; passes are joined by
+  global registration. Each pass uses the calibration's turntable axis unless
+  ``passes`` says otherwise: ``"passes": [{"pass": 1, "axis_point": [x, y,
+  z], "axis_direction": [x, y, z]}, {"pass": 2, "axis": null}]`` (mm, camera
+  frame; ``"axis": null``: no axis, the pass's views are placed globally).
+- ``pose``: a 4 x 4 rigid transform (mm) from the view's frame to the object
+  frame; views with poses are related by them (it wins over ``angle_deg``).
+- A view with none of these is placed by global registration alone.
+
+A session of point clouds from another scanner needs no frames and no
+calibration: each view gives ``"cloud": "scans/a.ply"`` (relative to the
+session folder; PLY, PCD, XYZ or PTS as Open3D reads them), optionally
+``"cloud_units"`` (``"mm"``, ``"cm"``, ``"m"``, ``"in"``; default mm) and
+``"sensor_origin": [x, y, z]`` (the scanner's position in the cloud's frame,
+mm). A cloud without normals needs ``sensor_origin`` (the normals are
+estimated and turned towards it) and is refused without it; ``camera`` may
+then be left out and ``"calibration": null``::
+
+    {"format": "fringescan-session", "version": 1, "calibration": null,
+     "views": [{"index": 0, "cloud": "bun000.ply", "cloud_units": "m",
+                "sensor_origin": [0, 0, 1000]},
+               {"index": 1, "cloud": "chin.ply", "cloud_units": "m",
+                "sensor_origin": [0, 0, 1000], "pass": 1}]}
 """
 
 from __future__ import annotations
@@ -37,6 +67,8 @@ from fringescan.processing.camera import PinholeModel
 FORMAT_NAME = "fringescan-session"
 FORMAT_VERSION = 1
 MANIFEST = "session.json"
+#: Length units a point-cloud view's file may be in (``cloud_units``), as factors to mm.
+CLOUD_UNITS = {"mm": 1.0, "cm": 10.0, "m": 1000.0, "in": 25.4}
 CALIBRATION = "calibration.yml"
 FRAME_KINDS = ("fringe", "gray", "white", "black")
 #: What the manifest records of how each frame was captured (the capture loop's metadata).
@@ -558,9 +590,15 @@ class Session:
         views = list(self.views) + ([self.manifest["reference"]]
                                     if "reference" in self.manifest else [])
         for v in views:
+            old = v.get("status", "missing")
+            if "cloud" in v:  # a point-cloud view: processed as soon as its file is there
+                new = "processed" if self.cloud_path(v["index"]).is_file() else "missing"
+                if new != old:
+                    v["status"] = new
+                    changed.append(f"view {v['index']}: {old} -> {new}")
+                continue
             folder = self.root / v["folder"]
             complete = all((folder / f["file"]).is_file() for f in v["frames"])
-            old = v.get("status", "missing")
             if not complete:
                 new = "missing"
             elif old == "processed" or (folder / "results" / "points.ply").is_file():
@@ -598,6 +636,10 @@ class Session:
 
     @property
     def camera_bit_depth(self) -> int:
+        if "camera" not in self.manifest:
+            raise SessionError(f"{self.root} has no camera entry (a session of point clouds): "
+                               "it has no frames to check or process; register its clouds "
+                               f"with `fringescan stitch {self.root}`")
         return int(self.manifest["camera"]["bit_depth"])
 
     @property
@@ -626,7 +668,22 @@ class Session:
         return self.root / v["folder"] / v["frames"][i]["file"]
 
     def results_dir(self, view: int | str) -> Path:
-        return self.root / self._view(view)["folder"] / "results"
+        v = self._view(view)
+        return self.root / v.get("folder", f"view_{v['index']:03d}") / "results"
+
+    def cloud_path(self, view: int | str) -> Path:
+        """The point-cloud file of a view given as a cloud (``"cloud"``, relative to the root).
+
+        Raises
+        ------
+        SessionError
+            If the view has frames instead (its cloud is ``results/points.ply``).
+        """
+        v = self._view(view)
+        if "cloud" not in v:
+            raise SessionError(f"view {view} has frames, not a cloud file; its cloud is "
+                               f"{self.results_dir(view) / 'points.ply'}")
+        return self.root / v["cloud"]
 
     # ---------------------------------------------------------------- capture
     def frame_done(self, view: int | str, i: int) -> bool:
@@ -691,6 +748,13 @@ class Session:
             views.append(self.manifest["reference"])
         out = []
         for v in views:
+            if "cloud" in v:
+                if view is None:
+                    continue  # a cloud view plans no frames
+                raise SessionError(
+                    f"view {v['index']} is a point cloud ({v['cloud']}), not fringe frames: "
+                    f"there is nothing to process; register the clouds with `fringescan "
+                    f"stitch {self.root}`")
             for f in v["frames"]:
                 p = self.root / v["folder"] / f["file"]
                 if not p.is_file():
@@ -715,17 +779,85 @@ class Session:
                                f"({names}{more}); rescan it or resume the capture")
         cam = self.manifest["camera"]
         shape = (int(cam["height"]), int(cam["width"]))
-        images = []
-        for f in v["frames"]:
-            p = self.root / v["folder"] / f["file"]
-            img = read_image(p)
+        return self._decode_view_frames(v, shape)
+
+    def _decode_view_frames(self, v: dict, shape: tuple[int, int]) -> ViewData:
+        """Decode a view's frames in parallel straight into their float64 stacks.
+
+        The same grouping as :func:`group_frames` (fringe stacks by ``(axis,
+        period_px)`` in capture order, Gray code by bit, white, black), but each
+        frame is decoded by a thread (``cv2.imdecode`` releases the GIL) and
+        written once into a slot of one preallocated array: no list of frames,
+        no ``np.stack`` copy (for the 146 frames of the thesis protocol the
+        serial read and the stacking took 15 s of a 25 s view). The content hash
+        combines each frame's sha256 (its file name and pixels) in capture order.
+        """
+        from concurrent.futures import ThreadPoolExecutor
+
+        import cv2
+
+        specs = v["frames"]
+        paths = [self.root / v["folder"] / f["file"] for f in specs]
+        groups: dict[tuple[str, float], list[int]] = {}
+        gray: list[tuple[int, int]] = []
+        singles: dict[str, int] = {}
+        gray_axis = None
+        for i, f in enumerate(specs):
+            kind = f["kind"]
+            if kind == "fringe":
+                groups.setdefault((f["axis"], float(f["period_px"])), []).append(i)
+            elif kind == "gray":
+                gray.append((int(f["bit"]), i))
+                gray_axis = f["axis"]
+            elif kind in ("white", "black"):
+                singles[kind] = i  # the last one wins, as in group_frames
+        order = [i for idx in groups.values() for i in idx]
+        order += [i for _, i in sorted(gray)]
+        order += list(singles.values())
+        slot = {i: k for k, i in enumerate(order)}
+        block = _frame_block((len(order),) + shape)
+        digests: list[bytes] = [b""] * len(specs)
+
+        def decode(i: int) -> None:
+            path = paths[i]
+            try:
+                data = np.frombuffer(path.read_bytes(), dtype=np.uint8)
+            except FileNotFoundError:
+                raise SessionError(f"frame file is missing: {path}") from None
+            img = cv2.imdecode(data, cv2.IMREAD_UNCHANGED) if data.size else None
+            if img is None:
+                raise SessionError(f"not a readable image (truncated or wrong format?): {path}")
+            if img.ndim == 3:  # colour capture from other hardware: use luminance
+                img = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
             if img.shape != shape:
-                raise SessionError(f"{p} is {img.shape[1]}x{img.shape[0]}, "
+                raise SessionError(f"{path} is {img.shape[1]}x{img.shape[0]}, "
                                    f"the manifest says {shape[1]}x{shape[0]}")
-            images.append(img)
-        return group_frames(v["frames"], images, index=v["index"],
-                            angle_deg=float(v.get("angle_deg", 0.0)),
-                            bit_depth=self.camera_bit_depth)
+            h = hashlib.sha256(str(specs[i].get("file", specs[i].get("kind"))).encode())
+            h.update(np.ascontiguousarray(img).data)
+            digests[i] = h.digest()
+            if i in slot:
+                block[slot[i]] = img
+
+        workers = max(1, min(8, os.cpu_count() or 1, len(specs)))
+        with ThreadPoolExecutor(workers) as pool:
+            list(pool.map(decode, range(len(specs))))  # re-raises the first failure
+        total = hashlib.sha256()
+        for d in digests:
+            total.update(d)
+        pos = 0
+        stacks, shifts = {}, {}
+        for key, idx in groups.items():
+            stacks[key] = block[pos:pos + len(idx)]
+            shifts[key] = np.array([float(specs[i]["shift_rad"]) for i in idx])
+            pos += len(idx)
+        gray_stack = block[pos:pos + len(gray)] if gray else None
+        pos += len(gray)
+        white = block[slot[singles["white"]]] if "white" in singles else None
+        black = block[slot[singles["black"]]] if "black" in singles else None
+        return ViewData(index=v["index"], angle_deg=float(v.get("angle_deg", 0.0)),
+                        stacks=stacks, shifts=shifts, white=white, black=black,
+                        gray=gray_stack, gray_axis=gray_axis,
+                        bit_depth=self.camera_bit_depth, content_hash=total.hexdigest())
 
     # ---------------------------------------------------------------- results
     def write_point_cloud(self, view: int | str, cloud: dict, name: str = "points") -> Path:
@@ -855,14 +987,52 @@ class _Checker:
         return v
 
 
+def _check_vector(c: _Checker, v: dict, key: str, path: str, shape: tuple[int, ...],
+                  unit: str) -> None:
+    """A finite number array of ``shape`` (nested lists), or null, under ``key``."""
+    if v.get(key) is None:
+        return
+    try:
+        a = np.asarray(v[key], dtype=np.float64)
+    except (TypeError, ValueError):
+        a = None
+    if a is None or a.shape != shape or not np.all(np.isfinite(a)):
+        want = " x ".join(map(str, shape))
+        c.add(path, f"expected {want} finite numbers{unit}, got {_shown(v[key])[:60]}")
+
+
+def _check_pose(c: _Checker, v: dict, path: str) -> None:
+    _check_vector(c, v, "pose", path, (4, 4), " (a 4 x 4 rigid transform, mm)")
+    if v.get("pose") is None or any(p.startswith(path) for p in c.problems):
+        return
+    T = np.asarray(v["pose"], dtype=np.float64)
+    R = T[:3, :3]
+    if not np.allclose(R @ R.T, np.eye(3), atol=1e-6) or np.linalg.det(R) < 0 \
+            or not np.allclose(T[3], [0, 0, 0, 1]):
+        c.add(path, "expected a rigid transform (rotation rows orthonormal to 1e-6, "
+              "determinant +1, last row 0 0 0 1); re-orthonormalise the rotation")
+
+
 def _check_view(c: _Checker, v: object, path: str, *, reference: bool) -> None:
     if not isinstance(v, dict):
         c.add(path, f"expected an object (a view), got {_shown(v)}")
         return
     if not reference:
         c.integer(v, "index", f"{path}.index", required=True, lo=0)
-    c.text(v, "folder", f"{path}.folder", required=True)
+        c.integer(v, "pass", f"{path}.pass", required=False, lo=0)
+        _check_pose(c, v, f"{path}.pose")
     c.number(v, "angle_deg", f"{path}.angle_deg", required=False, unit=" (degrees)")
+    if not reference and "cloud" in v:
+        # a point cloud from another scanner: no frames, no folder needed
+        c.text(v, "cloud", f"{path}.cloud", required=True)
+        c.text(v, "cloud_units", f"{path}.cloud_units", required=False,
+               choices=tuple(CLOUD_UNITS))
+        _check_vector(c, v, "sensor_origin", f"{path}.sensor_origin", (3,),
+                      " (the scanner's position in the cloud's frame, mm)")
+        if "frames" in v:
+            c.add(f"{path}.frames", "a view with a cloud has no frames; remove one of the two")
+        return
+    c.text(v, "folder", f"{path}.folder", required=True)
     frames = v.get("frames")
     if not isinstance(frames, list) or not frames:
         c.add(f"{path}.frames", "expected a non-empty list of frames, got "
@@ -894,9 +1064,15 @@ def validate_manifest(m: dict, where: str = "manifest") -> None:
     noise of the phase-fit residual); optional ``projector`` with positive
     integer ``width``/``height``; ``calibration`` a file name or ``null`` (no
     calibration: phase outputs only); ``views`` a non-empty list of views with
-    unique integer ``index``, unique ``folder``, finite ``angle_deg`` and
-    ``frames`` (``kind``, ``file``; fringe frames ``axis``, ``period_px`` > 0,
-    ``shift_rad``; Gray frames ``bit``); optional ``reference`` view.
+    unique integer ``index``, unique ``folder``, optional finite ``angle_deg``
+    (or null), optional ``pass`` (integer >= 0) and ``pose`` (4 x 4 rigid,
+    mm), and ``frames`` (``kind``, ``file``; fringe frames ``axis``,
+    ``period_px`` > 0, ``shift_rad``; Gray frames ``bit``) or, for a view
+    from another scanner, ``cloud`` (a file) with optional ``cloud_units``
+    and ``sensor_origin`` (3 numbers, mm) instead of frames and folder
+    (``camera`` is optional when every view is a cloud); optional
+    ``reference`` view; optional ``passes`` (``pass`` with ``axis_point``
+    and ``axis_direction``, or ``"axis": null``). See the module docstring.
 
     Parameters
     ----------
@@ -937,7 +1113,9 @@ def validate_manifest(m: dict, where: str = "manifest") -> None:
     if ver is not None and ver > FORMAT_VERSION:
         c.add("version", f"version {ver} is newer than this fringescan reads "
               f"({FORMAT_VERSION}); update fringescan")
-    cam = c.obj(m, "camera", "camera", required=True)
+    all_clouds = isinstance(m.get("views"), list) and bool(m["views"]) and all(
+        isinstance(v, dict) and "cloud" in v for v in m["views"])
+    cam = c.obj(m, "camera", "camera", required=not all_clouds)
     if cam is not None:
         for k in ("width", "height"):
             c.integer(cam, k, f"camera.{k}", required=True, lo=1)
@@ -979,5 +1157,42 @@ def validate_manifest(m: dict, where: str = "manifest") -> None:
                 seen_folder[folder] = i
     if "reference" in m:
         _check_view(c, m["reference"], "reference", reference=True)
+    passes = m.get("passes")
+    if passes is not None:
+        if not isinstance(passes, list):
+            c.add("passes", f"expected a list of passes, got {_shown(passes)[:40]}")
+            passes = []
+        for i, p in enumerate(passes):
+            pp = f"passes[{i}]"
+            if not isinstance(p, dict):
+                c.add(pp, f"expected an object (a pass), got {_shown(p)[:40]}")
+                continue
+            c.integer(p, "pass", f"{pp}.pass", required=True, lo=0)
+            if "axis" in p and p["axis"] is not None:
+                c.add(f"{pp}.axis", f"expected null (no turntable axis: the pass's views are "
+                      f"placed by global registration), got {_shown(p['axis'])[:40]}; give "
+                      "an axis as axis_point and axis_direction")
+            _check_vector(c, p, "axis_point", f"{pp}.axis_point", (3,), " (mm)")
+            _check_vector(c, p, "axis_direction", f"{pp}.axis_direction", (3,), "")
+            if (p.get("axis_point") is None) != (p.get("axis_direction") is None):
+                c.add(pp, "give both axis_point and axis_direction, or neither")
     if c.problems:
         raise SessionError("\n".join(f"{where}: {p}" for p in c.problems))
+
+
+def _frame_block(shape: tuple[int, ...]) -> np.ndarray:
+    """A float64 array for a view's frames on plain 4 KiB pages (anonymous ``mmap``).
+
+    numpy asks for transparent huge pages on large arrays; for a fresh 1.5 GB
+    block on a busy machine the kernel then compacts memory on first touch:
+    measured 30 ms CPU per 1.3 MP frame written, against 4.4 ms on plain pages
+    (and 2.2 ms for huge pages that happen to be free). The decode writes each
+    page once, so the predictable cost wins. Freed with the last array using it.
+    """
+    import mmap
+
+    nbytes = int(np.prod(shape)) * 8
+    if nbytes == 0:
+        return np.empty(shape, dtype=np.float64)
+    buf = mmap.mmap(-1, nbytes, flags=mmap.MAP_PRIVATE | mmap.MAP_ANONYMOUS)
+    return np.frombuffer(buf, dtype=np.float64).reshape(shape)

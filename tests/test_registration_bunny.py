@@ -116,8 +116,12 @@ def test_bun045_prior_is_rejected_and_replaced(bunny):
           f"{plain.fitness:.3f}, rmse {plain.inlier_rmse:.3f} mm; check: fitness "
           f"{d045['prior_fitness']:.3f}, rmse {d045['prior_rmse_mm']:.3f} mm")
     assert wrong_deg > 0.5
+    # the views whose names are right pass the prior check with some neighbour
     for i in (2, 3, 4, 5):
-        assert result.diagnostics[i]["initialisation"] == "prior"
+        assert result.diagnostics[i]["prior_ok"] is True
+    # and the 11 degrees are reported by name, not silently absorbed
+    assert d045["prior_deviation_deg"] > 5.0
+    assert any("bun045 was registered" in w for w in d045["warnings"])
 
 
 def test_fused_bunny_mesh_against_bun_zipper(bunny):
