@@ -55,14 +55,13 @@ def _progress(desc: str, quiet: bool) -> Any:
 
 
 def cmd_stitch(args: argparse.Namespace) -> int:
-    """Register the views of a session and write model/registration.json."""
-    from fringescan.processing.model import model_paths, stitch_session
-    from fringescan.processing.session import Session
+    """Register the views of a session and write model/registration.json.
 
-    calib = Session.open(args.session).calibration
-    if calib.turntable_axis_point is None or calib.turntable_axis_direction is None:
-        print("no turntable axis in the calibration: registering the views globally "
-              "(FPFH + RANSAC), in the order they were captured")
+    Exit status 2 (after writing the document, for inspection) when half of
+    the views or more could not be merged.
+    """
+    from fringescan.processing.model import model_paths, stitch_session
+
     bar = _progress(f"stitch {Path(args.session).name}", args.quiet)
     t0 = time.time()
     try:
@@ -71,20 +70,37 @@ def cmd_stitch(args: argparse.Namespace) -> int:
                              seed=args.seed, progress=bar)
     finally:
         bar.close()
+    if doc["global_start"]:
+        print("no view has a prior (no turntable axis, angle or pose): every pair of views "
+              "was registered globally (FPFH + RANSAC)")
     indices = doc["views"]
     for idx, d in zip(indices, doc["diagnostics"], strict=True):
         res = "-" if d["residual_mm"] is None else f"{d['residual_mm']:.3f} mm"
-        flag = f"  RESCAN: {d['reason']}" if d["rescan"] else ""
-        print(f"view {idx}: start {d['initialisation']}, residual {res}, correction "
-              f"{d['correction_deg']:.3f} deg / {d['correction_mm']:.3f} mm{flag}")
+        if not d["merged"]:
+            flag = f"  LEFT OUT: {d['reason']}"
+        else:
+            flag = "".join(f"  WARNING: {w}" for w in d["warnings"])
+        corr = ("" if d["correction_deg"] is None else
+                f", correction {d['correction_deg']:.3f} deg / {d['correction_mm']:.3f} mm")
+        print(f"view {idx}: start {d['initialisation']}, neighbours "
+              f"{[indices[j] for j in d['neighbours']]}, residual {res}{corr}{flag}")
+    for r in doc.get("rejected_edges", []):
+        print(f"rejected: {r['reason']}")
     if doc.get("loop_closure_deg") is not None:
-        print(f"loop closure before optimisation: {doc['loop_closure_deg']:.4f} deg, "
+        print(f"largest cycle residual before optimisation: {doc['loop_closure_deg']:.4f} deg, "
               f"{doc['loop_closure_mm']:.4f} mm")
     out = model_paths(args.session)["registration"]
-    print(f"registered {len(indices)} views in {time.time() - t0:.1f} s -> {out}")
+    merged = [i for i, d in zip(indices, doc["diagnostics"], strict=True) if d["merged"]]
+    print(f"registered {len(merged)} of {len(indices)} views in {time.time() - t0:.1f} s "
+          f"-> {out}")
     rescan = [i for i, d in zip(indices, doc["diagnostics"], strict=True) if d["rescan"]]
     if rescan:
         print(f"views to rescan: {rescan}", file=sys.stderr)
+    if 2 * len(merged) <= len(indices):
+        left = [i for i in indices if i not in merged]
+        return _fail(f"only {len(merged)} of {len(indices)} views could be registered "
+                     f"(views {left} left out, reasons above); the model would be mostly "
+                     "missing: rescan them or check their angles and passes")
     return 0
 
 
@@ -95,12 +111,28 @@ def cmd_mesh(args: argparse.Namespace) -> int:
     t0 = time.time()
     props = mesh_session(args.session, depth=args.depth, trim=args.trim,
                          voxel_mm=args.voxel_mm, smooth=args.smooth, triangles=args.triangles,
-                         colour_white=None if args.raw_colours else args.colour_white)
+                         colour_white=None if args.raw_colours else args.colour_white,
+                         max_filled_share=args.max_filled_share)
     g = props.get("colour_gain")
     gain = "" if g is None else f"colour gain {g:.2f}, "
-    print(f"mesh: {props['triangles']} triangles, watertight {props['watertight']}, area "
-          f"{props['area_mm2']:.0f} mm^2, volume {props['volume_mm3']:.0f} mm^3 "
-          f"({gain}{time.time() - t0:.1f} s) -> {model_paths(args.session)['mesh']}")
+    if props.get("edits"):
+        e = props["edits"]
+        print(f"edits of model/edits.json applied: {e['kept_points']:,} of "
+              f"{e['fused_points']:,} fused points kept ({e['edits']} edits)")
+    closed = "closed (watertight)" if props["watertight"] else "open (not watertight)"
+    print(f"mesh: {props['triangles']:,} triangles in {props['components']} component(s), "
+          f"{closed}, area {props['area_mm2']:,.0f} mm², volume "
+          f"{props['volume_mm3']:,.0f} mm³ ({gain}{time.time() - t0:.1f} s) -> "
+          f"{model_paths(args.session)['mesh']}")
+    print(f"filled (not measured: farther than {props['measured_tolerance_mm']:.2f} mm from "
+          f"every measured point): {props['filled_area_mm2']:,.0f} mm², "
+          f"{props['filled_share']:.1%} of the surface")
+    for shell in props["inner_shells_removed"]:
+        print(f"removed an inner shell: {shell['triangles']} triangles, "
+              f"{shell['volume_mm3']:.1f} mm³, {shell['reason']}")
+    for hole in props["open_holes"]:
+        print(f"hole left open: {hole['edges']} edges, perimeter {hole['perimeter_mm']:.1f} mm "
+              f"({hole['reason']})", file=sys.stderr)
     return 0
 
 
@@ -110,12 +142,29 @@ def cmd_export(args: argparse.Namespace) -> int:
 
     from fringescan.processing.model import export_session_mesh
 
-    files = export_session_mesh(args.session, args.format, args.output,
-                                step_triangles=args.step_triangles,
-                                texture_size_px=args.texture_size)
+    triangles = args.triangles if args.triangles is not None else args.step_triangles
+    files = export_session_mesh(args.session, args.format, args.output, triangles=triangles,
+                                frame=args.frame, texture_size_px=args.texture_size)
     prov = json.loads(files[-1].read_text(encoding="utf-8"))
+    extra = prov.get("extra") or {}
+    res, fr = extra.get("resolution", {}), extra.get("frame", {})
+    default = " (the STEP default; --triangles N or full to choose)" \
+        if res.get("default_used") and res["triangles_written"] < res["triangles_in_mesh"] else ""
     print(f"wrote {', '.join(str(f) for f in files)} (mm; "
           f"{len(prov.get('raw_frames_sha256') or {})} frame hashes)")
+    print(f"{res.get('triangles_written')} of {res.get('triangles_in_mesh')} triangles"
+          f"{default}; frame: {fr.get('description')}")
+    if fr.get("name") == "object" and "fallback" in str(fr.get("description")):
+        print(f"warning: {fr['axis']}", file=sys.stderr)
+    filled = extra.get("filled") or {}
+    if filled.get("filled_known"):
+        print(f"filled (not measured) surface: {filled['filled_area_mm2']:.0f} mm², "
+              f"{filled['filled_share']:.1%}")
+    if "step_check" in extra:
+        c = extra["step_check"]
+        print(f"STEP read back: {c['solids']} solid(s), volume {c['volume_mm3']:.1f} mm³ "
+              f"(mesh {c['mesh_volume_mm3']:.1f}), area {c['area_mm2']:.1f} mm² "
+              f"(mesh {c['mesh_area_mm2']:.1f})")
     return 0
 
 
@@ -135,16 +184,22 @@ def add_commands(subparsers: Any) -> None:
     'stl'
     """
     s = subparsers.add_parser(
-        "stitch", help="register the turntable views of a session (poses and diagnostics)",
+        "stitch", help="register the views of a session (poses and diagnostics)",
         description="Register the per-view point clouds (results/points.ply from `fringescan "
-                    "process`) starting from the turntable axis and angles: checked ICP, "
-                    "global registration where the prior fails, pose graph with loop closure. "
-                    "Writes SESSION/model/registration.json; lengths in mm, angles in degrees.")
+                    "process`, or the cloud files of a point-cloud session): every pair of "
+                    "views is tried, from the turntable angles of its pass or the given poses "
+                    "where both views have them, by global registration (FPFH + RANSAC) "
+                    "otherwise, scored after ICP; wrong alignments are rejected by the "
+                    "residuals of the pose graph's cycles, duplicates and views that fit "
+                    "nowhere are named and left out; pose-graph optimisation. Writes "
+                    "SESSION/model/registration.json; lengths in mm, angles in degrees. "
+                    "Exit status 2 when half of the views or more are left out.")
     s.add_argument("session", help="session folder")
     s.add_argument("--voxel-mm", type=float, default=1.0,
                    help="ICP sampling in mm (default 1.0; about twice the point spacing)")
     s.add_argument("--min-fitness", type=float, default=0.3,
-                   help="least overlap (fraction of points) of neighbouring views (default 0.3)")
+                   help="least overlap (fraction of points) for ICP from a prior to pass "
+                        "without a global registration being tried (default 0.3)")
     s.add_argument("--colored", action="store_true",
                    help="coloured ICP (uses the fringe background as texture)")
     s.add_argument("--seed", type=int, default=0, help="seed of the global registration")
@@ -154,9 +209,13 @@ def add_commands(subparsers: Any) -> None:
     m = subparsers.add_parser(
         "mesh", help="fuse the registered views into a watertight mesh",
         description="Screened Poisson reconstruction of the registered views, density "
-                    "trimming, hole filling, optional Taubin smoothing and decimation, "
-                    "per-vertex colour blended across views and brightened by one gain "
-                    "(--colour-white). Writes SESSION/model/mesh.ply (mm) and mesh.json.")
+                    "trimming, hole filling (minimum-area, manifold; holes too large stay "
+                    "open and are listed), inner shells removed, optional Taubin smoothing "
+                    "and decimation, per-vertex colour blended across views and brightened "
+                    "by one gain (--colour-white). Every vertex and triangle is flagged "
+                    "measured or filled by its distance to the nearest measured point. "
+                    "Writes SESSION/model/mesh.ply (mm) and mesh.json (filled area and share, "
+                    "components, open holes); refused when more than half is filled.")
     m.add_argument("session", help="session folder (after `fringescan stitch`)")
     m.add_argument("--depth", type=int, default=8,
                    help="octree depth (default 8: cell = 1.1 x object size / 256)")
@@ -173,21 +232,34 @@ def add_commands(subparsers: Any) -> None:
                         "the whole model (default 0.95; the gain is in model/mesh.json)")
     m.add_argument("--raw-colours", action="store_true",
                    help="keep the fringe background as a fraction of full scale (no gain)")
+    m.add_argument("--max-filled-share", type=float, default=0.5,
+                   help="refuse a mesh with more of its area filled than measured (default "
+                        "0.5; 1 meshes a deliberately partial scan)")
     m.set_defaults(func=_guarded(cmd_mesh))
 
     e = subparsers.add_parser(
         "export", help="export the mesh as STL, PLY, OBJ, GLB or STEP",
-        description="Write SESSION/model/mesh.ply in another format (mm; GLB in metres as "
-                    "glTF requires), with a provenance sidecar FILE.json (software version, "
-                    "parameters, calibration, hashes of the raw frames).")
+        description="Write SESSION/model/mesh.ply in another format (mm; GLB in metres and "
+                    "+Y up as glTF requires) in the object frame, with a provenance sidecar "
+                    "FILE.json (units, frame and its transform, resolution, filled area, "
+                    "software version, parameters, calibration, hashes of the raw frames). "
+                    "Surface no view measured is marked: PLY vertex/face property 'filled' and "
+                    "'distance_mm', OBJ/GLB material 'fringescan_filled'. STEP: one solid per "
+                    "component, read back and checked (volume and area within 0.1 %%).")
     e.add_argument("session", help="session folder (after `fringescan mesh`)")
     e.add_argument("--format", required=True, choices=["stl", "ply", "obj", "glb", "step"],
                    help="file format")
     e.add_argument("--output", default=None,
                    help="output file (default: SESSION/model/mesh.FORMAT, mesh_export.ply for "
                         "PLY; never over the session's frames, manifest, calibration or model)")
-    e.add_argument("--step-triangles", type=int, default=5000,
-                   help="STEP: decimate to this many triangles first (default 5000)")
+    e.add_argument("--triangles", default=None, metavar="N|full",
+                   help="resolution written: decimate to N triangles (each component keeps its "
+                        "share) or 'full' (default: full, STEP 20000: one CAD face each)")
+    e.add_argument("--step-triangles", type=int, default=None, help=argparse.SUPPRESS)
+    e.add_argument("--frame", choices=["object", "camera"], default="object",
+                   help="coordinates: 'object' (default: +Z along the turntable axis, origin "
+                        "on it, the lowest measured point at z = 0, mm) or 'camera' (view "
+                        "0's camera frame)")
     e.add_argument("--texture-size", type=int, default=0, metavar="PX",
                    help="OBJ/GLB: bake the vertex colours into a PX x PX texture atlas "
                         "(UVs + PNG) instead of vertex colours (default 0: vertex colours)")

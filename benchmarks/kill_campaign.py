@@ -221,7 +221,9 @@ def argv_for(step: str, session: Path, rig: Path, old: bool = False) -> list[str
     if step == "stitch":
         return ["stitch", s, "--quiet"] + (OLD_ARGS["stitch"] if old else [])
     if step == "mesh":
-        return ["mesh", s] + (OLD_ARGS["mesh"] if old else ["--depth", "6"])
+        # two views of a sphere cover under half of it: a deliberately partial model
+        return ["mesh", s, "--max-filled-share", "1"] + (OLD_ARGS["mesh"] if old
+                                                          else ["--depth", "6"])
     return ["export", s, "--format", step.split("-", 1)[1]]
 
 

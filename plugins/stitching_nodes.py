@@ -26,14 +26,15 @@ __all__ = ["NODES", "CompareMeshNode", "ExportMeshNode", "PoissonMeshNode",
 
 
 class SessionViewsNode(Node):
-    """All views' point clouds of a session (results/points.ply) with the turntable prior."""
+    """All views' point clouds of a session with the priors its manifest declares."""
 
     type_name = "source.session_views"
-    version = 1
+    version = 2
     category = "source"
-    description = ("Read every view's results/points.ply (from `fringescan process`), its "
-                   "turntable angle and the calibrated turntable axis.")
-    outputs = (Port("views", "views", "clouds in their camera frames, with angles and axis"),)
+    description = ("Read every view's cloud (results/points.ply from `fringescan process`, or "
+                   "the cloud file of a point-cloud session) and its prior: the view's pose, "
+                   "or its turntable angle with its pass's axis, or none.")
+    outputs = (Port("views", "views", "clouds in their own frames, with priors and groups"),)
     params = (Param("path", "str", "", description="session folder"),)
     cacheable = False  # reads files
 
@@ -46,15 +47,16 @@ class SessionViewsNode(Node):
 
 
 class RegisterViewsNode(Node):
-    """Register turntable views: checked ICP from the prior, global fallback, pose graph."""
+    """Register views: all candidate pairs, cycle-checked pose graph, named flags."""
 
     type_name = "stitch.register_views"
-    version = 1
+    version = 2
     category = "stitching"
-    description = ("Poses of every view from the turntable axis and angles, refined by "
-                   "point-to-plane (or coloured) ICP, global registration (FPFH + RANSAC) "
-                   "where the prior fails its check, and a pose graph with loop closure.")
-    inputs = (Port("views", "views", "clouds with angles and turntable axis"),)
+    description = ("Poses of every view: each pair tried from the priors (turntable angles "
+                   "of one pass, given poses) or by global registration (FPFH + RANSAC), "
+                   "scored after ICP; wrong edges rejected by the pose graph's cycle "
+                   "residuals; duplicates and views that fit nowhere named and left out.")
+    inputs = (Port("views", "views", "clouds with priors (or angles and a turntable axis)"),)
     outputs = (Port("registration", "registration", "poses and per-view diagnostics"),)
     params = (
         Param("voxel_mm", "float", 1.0, range=(0.05, 50.0), unit="mm",
@@ -63,6 +65,8 @@ class RegisterViewsNode(Node):
               description="least overlap for a prior to pass its check"),
         Param("min_overlap", "float", 0.05, range=(0.001, 1.0),
               description="least overlap for two views to count as overlapping"),
+        Param("cycle_tolerance_deg", "float", 2.0, range=(0.01, 45.0), unit="deg",
+              description="largest rotation residual around a consistent cycle of views"),
         Param("method", "choice", "point_to_plane", choices=("point_to_plane", "colored"),
               description="ICP variant"),
         Param("seed", "int", 0, range=(0, 2**31 - 1), description="global registration seed"),
@@ -72,14 +76,18 @@ class RegisterViewsNode(Node):
         from fringescan.processing.registration import register_views, turntable_poses
 
         v = inputs["views"]
-        if v.get("axis_point") is None or v.get("axis_direction") is None:
-            raise ValueError("stitch.register_views: the views carry no turntable axis; "
-                             "calibrate the turntable first")
-        prior = turntable_poses(v["angles_deg"], v["axis_point"], v["axis_direction"])
-        res = register_views(v["clouds"], prior, voxel_mm=params["voxel_mm"],
+        if "priors" in v:  # from source.session_views
+            prior, groups = v["priors"], v.get("groups")
+        elif v.get("axis_point") is not None and v.get("axis_direction") is not None:
+            prior = turntable_poses(v["angles_deg"], v["axis_point"], v["axis_direction"])
+            groups = None
+        else:  # no prior at all: every pair by global registration
+            prior, groups = None, None
+        res = register_views(v["clouds"], prior, groups=groups, voxel_mm=params["voxel_mm"],
                              min_fitness=params["min_fitness"],
-                             min_overlap=params["min_overlap"], method=params["method"],
-                             rng=params["seed"], progress=progress)
+                             min_overlap=params["min_overlap"],
+                             cycle_tolerance_deg=params["cycle_tolerance_deg"],
+                             method=params["method"], rng=params["seed"], progress=progress)
         return {"registration": res}
 
 
@@ -87,11 +95,12 @@ class PoissonMeshNode(Node):
     """Fuse registered views into a watertight mesh (screened Poisson, trim, fill, smooth)."""
 
     type_name = "mesh.poisson"
-    version = 1
+    version = 2
     category = "meshing"
     description = ("Screened Poisson reconstruction of the merged views with density "
-                   "trimming and hole filling, optional Taubin smoothing and decimation, "
-                   "per-vertex colour blended across views.")
+                   "trimming, manifold hole filling and inner shells removed, optional Taubin "
+                   "smoothing and decimation, per-vertex colour blended across views; every "
+                   "vertex and triangle flagged measured or filled.")
     inputs = (Port("views", "views"), Port("registration", "registration"))
     outputs = (Port("mesh", "mesh", "watertight mesh, mm"),)
     params = (
@@ -107,7 +116,8 @@ class PoissonMeshNode(Node):
     def run(self, inputs: dict, params: dict, progress: Progress) -> dict:
         from fringescan.processing.meshing import (
             blend_vertex_colors,
-            decimate_mesh,
+            decimate_components,
+            flag_filled,
             fuse_views,
             poisson_mesh,
             smooth_mesh,
@@ -117,13 +127,27 @@ class PoissonMeshNode(Node):
         reg = inputs["registration"]
         merged = [d["merged"] for d in reg.diagnostics]
         pts, nrm, _ = fuse_views(clouds, reg.poses, merged)
+        root = inputs["views"].get("session_path")
+        if root:  # the session's edits (crop, lasso, plane cut), as `fringescan mesh` applies
+            from fringescan.processing.cloud_edit import apply_edits, load_edits
+
+            edits = load_edits(root)
+            if edits:
+                keep = apply_edits(pts, edits)
+                if keep.sum() < 100:
+                    raise ValueError(f"the {len(edits)} edits of {root}/model/edits.json keep "
+                                     f"{int(keep.sum())} of {len(pts)} points: nothing to mesh")
+                pts, nrm = pts[keep], nrm[keep]
         check_cancelled(progress)
-        mesh, _ = poisson_mesh(pts, nrm, depth=params["depth"], density_quantile=params["trim"],
-                               voxel_mm=params["voxel_mm"] or None)
+        mesh, _, report = poisson_mesh(pts, nrm, depth=params["depth"],
+                                       density_quantile=params["trim"],
+                                       voxel_mm=params["voxel_mm"] or None, return_report=True)
         if params["smooth"]:
             mesh = smooth_mesh(mesh, params["smooth"])
         if params["triangles"]:
-            mesh = decimate_mesh(mesh, params["triangles"])
+            mesh = decimate_components(mesh, params["triangles"])
+        if params["smooth"] or params["triangles"]:  # vertices moved: measure again
+            mesh = flag_filled(mesh, pts, tolerance_mm=report["tolerance_mm"])
         if all(c.colors is not None for c in clouds):
             col = blend_vertex_colors(mesh.vertices, clouds, reg.poses, merged=merged,
                                       radius_mm=max(2.0 * (params["voxel_mm"] or 0.5), 1.0))
@@ -134,20 +158,26 @@ class PoissonMeshNode(Node):
 
 
 class CompareMeshNode(Node):
-    """Signed distances of a mesh's vertices to a reference mesh (RMS, percentiles)."""
+    """Mesh against a reference mesh by area-uniform sampling, both ways (RMS, percentiles)."""
 
     type_name = "analysis.compare_mesh"
-    version = 1
+    version = 2
     category = "analysis"
-    description = "Cloud-to-mesh signed distances of the model to a reference mesh file (mm)."
+    description = ("Distances of the model to a reference mesh file and back (mm), from "
+                   "points sampled uniformly by area on each surface; vertex-based figures "
+                   "hide large flat triangles.")
     inputs = (Port("mesh", "mesh"),)
-    outputs = (Port("report", "report", "distances_mm per vertex, rms_mm, p50/p95/p99_mm"),)
+    outputs = (Port("report", "report", "mesh_to_reference and reference_to_mesh: rms_mm, "
+                                        "mean_mm, p50/p95/p99_mm, max_mm; rms_mm of both"),)
     params = (
         Param("reference", "str", "", description="reference mesh file (PLY/STL/OBJ)"),
         Param("scale", "float", 1.0, range=(1e-6, 1e6),
               description="multiplies the reference coordinates into mm (1000 for metres)"),
         Param("max_distance_mm", "float", None, range=(0.0, 1e6), unit="mm", optional=True,
-              description="leave farther vertices out of the statistics"),
+              description="leave farther samples out of the statistics"),
+        Param("samples", "int", 100_000, range=(100, 10**7),
+              description="points sampled on each surface"),
+        Param("seed", "int", 0, range=(0, 2**31 - 1), description="sampling seed"),
     )
     cacheable = False  # reads a file
 
@@ -157,29 +187,34 @@ class CompareMeshNode(Node):
                              f"'{params['reference']}'")
         import open3d as o3d
 
-        from fringescan.processing.meshing import Mesh, compare_meshes
+        from fringescan.processing.meshing import Mesh, surface_distance
 
         ref = Mesh.from_open3d(o3d.io.read_triangle_mesh(params["reference"]))
+        if len(ref.triangles) == 0:
+            raise ValueError(f"analysis.compare_mesh: '{params['reference']}' holds no "
+                             "triangles (a point cloud?); give a mesh file")
         ref.vertices = ref.vertices * params["scale"]
-        return {"report": compare_meshes(inputs["mesh"].vertices, ref,
-                                         max_distance_mm=params["max_distance_mm"])}
+        return {"report": surface_distance(inputs["mesh"], ref, params["samples"],
+                                           rng=params["seed"],
+                                           max_distance_mm=params["max_distance_mm"])}
 
 
 class ExportMeshNode(Node):
     """Write a mesh as STL, PLY, OBJ, GLB or STEP with its provenance sidecar."""
 
     type_name = "io.export_mesh"
-    version = 1
+    version = 2
     category = "io"
     description = ("Export the mesh (mm; GLB in metres) with a provenance sidecar FILE.json; "
-                   "STEP is a faceted solid of the mesh decimated to 'step_triangles'.")
+                   "STEP is one faceted solid per component, read back and checked; "
+                   "'triangles' sets the resolution (0: every triangle).")
     inputs = (Port("mesh", "mesh"),)
     outputs = (Port("path", "path", "the file written"),)
     params = (
         Param("path", "str", "", description="output file"),
         Param("format", "choice", "stl", choices=("stl", "ply", "obj", "glb", "step")),
-        Param("step_triangles", "int", 5000, range=(4, 10**6),
-              description="STEP: decimate to this many triangles first"),
+        Param("triangles", "int", 0, range=(0, 10**8),
+              description="decimate to this many triangles first (0: every triangle)"),
     )
     cacheable = False  # a side effect: always write
 
@@ -187,13 +222,19 @@ class ExportMeshNode(Node):
         if not params["path"]:
             raise ValueError("io.export_mesh: set 'path' to the output file")
         from fringescan.processing.export import export_mesh
-        from fringescan.processing.meshing import decimate_mesh
+        from fringescan.processing.meshing import decimate_components
 
         mesh = inputs["mesh"]
-        if params["format"] == "step":
-            mesh = decimate_mesh(mesh, params["step_triangles"])
+        n = len(mesh.triangles)
+        if params["triangles"]:
+            if params["triangles"] < 4:
+                raise ValueError("io.export_mesh: 'triangles' must be 0 (all) or at least 4")
+            mesh = decimate_components(mesh, params["triangles"])
         files = export_mesh(params["path"], mesh, params["format"],
-                            provenance={"parameters": dict(params)})
+                            provenance={"parameters": dict(params), "extra": {
+                                "units": "mm", "frame": "the mesh's own (as given)",
+                                "resolution": {"triangles_in_mesh": n,
+                                               "triangles_written": len(mesh.triangles)}}})
         return {"path": os.fspath(files[0])}
 
 
