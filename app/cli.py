@@ -255,6 +255,13 @@ def _cmd_process(args: argparse.Namespace) -> int:
     unknown = [v for v in views if v not in session.view_indices]
     if unknown:
         return _fail(f"views {unknown} are not in this session (views: {session.view_indices})")
+    clouds = [v for v in views if "cloud" in session._view(v)]
+    if clouds and not args.views and len(clouds) < len(views):
+        # a mixed session: the point-cloud views are measured already (`stitch` reads them);
+        # a session of clouds only, or a cloud asked for by --views, is refused by name below
+        print(f"views {', '.join(map(str, clouds))} are point clouds (manifest 'cloud'): "
+              "nothing to process, `fringescan stitch` uses them as they are")
+        views = [v for v in views if v not in clouds]
     incomplete = {v: session.missing_frames(v) for v in views}
     incomplete = {v: m for v, m in incomplete.items() if m}
     if incomplete:

@@ -643,7 +643,7 @@ class MainWindow(QMainWindow):
         except SessionError:  # no calibration: shown in the camera frame
             axis = (None, None)
         reader = _CloudReader(f"view_{int(view):03d}", ply, every,
-                              float(entry.get("angle_deg", 0.0)), *axis, self)
+                              float(entry.get("angle_deg") or 0.0), *axis, self)
         reader.read.connect(self._processed_view_read)
         reader.finished.connect(lambda r=reader: self._reader_done(r))
         self._readers.append(reader)

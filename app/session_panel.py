@@ -1004,7 +1004,8 @@ class SessionPanel(QWidget):
         s = Session.open(path)
         self.session_path = os.fspath(path)
         self.folder.setText(self.session_path)
-        self.ring.set_views({int(v["index"]): float(v["angle_deg"]) for v in s.views},
+        # views off the turntable (a pose, a cloud, no angle) sit at 0 on the ring
+        self.ring.set_views({int(v["index"]): float(v.get("angle_deg") or 0.0) for v in s.views},
                             view_states(path))
         self.ring.reasons = view_reasons(path)
         proto = s.manifest.get("protocol", {}).get("name")

@@ -251,7 +251,7 @@ class SessionViewsProcessNode(Node):
                                                   for n in cacheable) else "done"
             if problem:
                 state = "failed"
-            angle = float(session._view(v).get("angle_deg", 0.0))
+            angle = float(session._view(v).get("angle_deg") or 0.0)
             rows.append({"view": v, "angle_deg": angle, "state": state, "why": problem or "",
                          "quality": quality_text(quality), "n_points": quality.get("n_points")})
             report(f"view {v}", state, problem or quality_text(quality))

@@ -1509,6 +1509,10 @@ def check_session(session: Any, views: Sequence[int] | None = None, *,
     indices = list(session.view_indices) if views is None else [int(v) for v in views]
     for v in indices:
         session._view(v)  # raises SessionError naming the known views
+    if len(session.manifest.get("cameras") or []) >= 2:
+        # the per-view checks group one camera's frames; both cameras' would mix
+        raise SessionError(f"{session.root} is a two-camera session (manifest 'cameras'): its "
+                           "frames are checked and measured by `fringescan stereo process`")
     cal_name = session.manifest.get("calibration", CALIBRATION)
     # "calibration": null is a session of images only (phase maps, no points)
     cal_path = session.root / (cal_name if cal_name is not None else CALIBRATION)

@@ -771,6 +771,10 @@ class Session:
             Naming the missing or unreadable frames, or frames of the wrong size.
         """
         v = self._view(view)
+        if len(self.manifest.get("cameras") or []) >= 2:
+            raise SessionError(f"view {view} of a two-camera session holds both cameras' frames: "
+                               "measure it with `fringescan stereo process` (or read it with "
+                               "fringescan.processing.stereo.load_two_camera_view)")
         missing = self.missing_frames(view)
         if missing:
             names = ", ".join(p.name for p in missing[:5])
@@ -854,7 +858,7 @@ class Session:
         pos += len(gray)
         white = block[slot[singles["white"]]] if "white" in singles else None
         black = block[slot[singles["black"]]] if "black" in singles else None
-        return ViewData(index=v["index"], angle_deg=float(v.get("angle_deg", 0.0)),
+        return ViewData(index=v["index"], angle_deg=float(v.get("angle_deg") or 0.0),
                         stacks=stacks, shifts=shifts, white=white, black=black,
                         gray=gray_stack, gray_axis=gray_axis,
                         bit_depth=self.camera_bit_depth, content_hash=total.hexdigest())

@@ -258,7 +258,7 @@ def load_two_camera_view(session: Session, view: int) -> tuple[ViewData, ViewDat
         if not per[cam][0]:
             raise SessionError(f"view {view}: camera {cam} took no frames")
         out.append(group_frames(per[cam][0], per[cam][1], index=v["index"],
-                                angle_deg=float(v.get("angle_deg", 0.0)),
+                                angle_deg=float(v.get("angle_deg") or 0.0),
                                 bit_depth=int(cams[cam]["bit_depth"])))
     return out[0], out[1]
 

@@ -274,3 +274,16 @@ def test_process_and_check_refuse_a_cloud_session_by_name(tmp_path, capsys):
     assert _cli(["check", str(s)]) == 2
     err = capsys.readouterr().err
     assert "has no camera entry (a session of point clouds)" in err
+
+
+def test_process_skips_the_cloud_views_of_a_mixed_session(tmp_path, capsys):
+    """A captured view among point clouds: the clouds are said and skipped, the view is read."""
+    p, n = render(0.0)
+    write_cloud(tmp_path / "a.ply", p, n)
+    s = make_session(tmp_path, [{"index": 0, "cloud": "a.ply", "angle_deg": None},
+                                {"index": 1, "angle_deg": 30.0, "folder": "view_001",
+                                 "frames": [{"file": "0000_white.png", "kind": "white"}]}],
+                     camera={"width": 64, "height": 48, "bit_depth": 8})
+    _cli(["process", str(s), "--quiet"])
+    out = capsys.readouterr()
+    assert "views 0 are point clouds" in out.out and "Traceback" not in out.err
