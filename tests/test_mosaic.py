@@ -43,6 +43,8 @@ def test_mosaic_drift_per_metre_against_the_truth(road_maps):
     hmax = float(np.nanmax(np.abs(np.concatenate([f.height.ravel() for f in frames]))))
     per_pair = hmax / road.L_mm * road.shift_px_per_frame + 0.1
     bound = per_pair / road.shift_px_per_frame * 1000.0
+    print(f"\nmosaic of {len(maps)} frames: drift {drift:.2f} mm/m (bound {bound:.1f}, dead "
+          f"reckoning with the {SPEED_ERROR:.0%} speed error {SPEED_ERROR * 1000:.0f})")
     assert drift < bound
     # Registration, not dead reckoning: the 3 % speed error is gone.
     assert drift < SPEED_ERROR * 1000.0 / 10
