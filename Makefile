@@ -10,5 +10,7 @@ test:        ## set up and run every test (fast and slow), as CI does
 test-fast:   ## the fast tests only
 	bash scripts/test.sh -m "not slow"
 
-bench:       ## speed of phase and unwrapping beside scikit-image and OpenCV
-	bash scripts/setup.sh && .venv/bin/python benchmarks/bench_core.py
+bench:       ## each kernel beside its floor and its peer (scikit-image, OpenCV); stream; a view; batch
+	bash scripts/setup.sh && .venv/bin/python benchmarks/bench_core.py \
+	  && .venv/bin/python benchmarks/bench_stream.py && .venv/bin/python benchmarks/bench_view.py \
+	  && .venv/bin/python benchmarks/bench_batch.py
