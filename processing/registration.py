@@ -230,6 +230,17 @@ class ViewCloud:
             self.colors = np.clip(self.colors[keep], 0.0, 1.0)
 
 
+def _label(name: str) -> str:
+    """A view's name in a sentence: "view 3" for "3" and for "view 3" alike.
+
+    Examples
+    --------
+    >>> _label("3"), _label("view 3"), _label("bun045")
+    ('view 3', 'view 3', 'bun045')
+    """
+    return f"view {name}" if str(name).isdigit() else str(name)
+
+
 def _as_views(clouds: Any) -> list[ViewCloud]:
     views = []
     for i, c in enumerate(clouds):
@@ -930,7 +941,7 @@ def register_views(clouds: Any, prior_poses: Any = None, *, groups: Any = None,
 
     pcs, gpcs, feats = [], [None] * n, [None] * n
     for v in views:
-        tick(f"preparing view {v.name}")
+        tick(f"preparing {_label(v.name)}")
         if v.points.shape[0] < 30:
             raise ValueError(f"view '{v.name}' has only {v.points.shape[0]} valid points; "
                              "at least 30 are needed (rescan it or drop it)")
@@ -980,7 +991,7 @@ def register_views(clouds: Any, prior_poses: Any = None, *, groups: Any = None,
 
     for a in range(n):
         for b in range(a + 1, n):
-            tick(f"aligning {views[b].name} with {views[a].name}")
+            tick(f"aligning {_label(views[b].name)} with {_label(views[a].name)}")
             if grp[a] is not None and grp[a] == grp[b]:
                 init = np.linalg.inv(priors[a]) @ priors[b]
                 far = pose_difference(priors[a], priors[b])[0] > max_pair_angle_deg
