@@ -99,6 +99,26 @@ def session_calibration(rig):
                      "'calibration: rig.yml' to the rig file")
 
 
+def _plan_new_pass(session, spec: dict, args: argparse.Namespace) -> str | None:
+    """Append the views of ``--new-pass`` to a session; the line to print, None on a refusal."""
+    from fringescan.devices.capture import plan_pass
+    from fringescan.processing.session import SessionError
+
+    try:
+        new = plan_pass(session, spec, views=args.views, step_deg=args.step_deg,
+                        tilt_deg=args.tilt_deg)
+    except (ValueError, SessionError) as exc:
+        _fail(str(exc))
+        return None
+    number = session.views[-1]["pass"]
+    how = (f"the virtual object tilted by {args.tilt_deg or 0.0:g} deg"
+           if spec.get("scene") is not None else
+           "the object turned over or tilted on the turntable: you are asked to confirm "
+           "before its first view")
+    return (f"pass {number} of {session.root}: {len(new)} views x {args.step_deg:g} deg "
+            f"(views {new[0]}..{new[-1]}), {how}")
+
+
 def cmd_scan(args: argparse.Namespace) -> int:
     """``scan`` under the session's write lock (one writer; stray temporaries of a killed
     writer removed before a resume)."""
@@ -106,10 +126,13 @@ def cmd_scan(args: argparse.Namespace) -> int:
     from fringescan.processing.session import SessionError
 
     out = Path(args.output)
-    if (args.resume or args.rescan is not None) and not out.is_dir():
-        raise SessionError(f"no session folder at {out}")
+    existing = args.resume or args.rescan is not None or args.new_pass
+    if existing and not out.is_dir():
+        raise SessionError(f"no session folder at {out}" + (
+            ": --new-pass adds a pass to a session you captured (scan it first without "
+            "--new-pass)" if args.new_pass else ""))
     with session_lock(out, "fringescan scan"):
-        if args.resume or args.rescan is not None:
+        if existing:
             stray = remove_stray_temporaries(out)
             if stray:
                 print(f"removed {len(stray)} unfinished temporary files of an interrupted "
@@ -126,12 +149,21 @@ def _cmd_scan(args: argparse.Namespace) -> int:
     from fringescan.processing.session import Session, SessionError
 
     out = Path(args.output)
+    if args.new_pass and (args.resume or args.rescan is not None):
+        return _fail("--new-pass starts a new pass; --resume/--rescan continue the views there "
+                     "are: use one of them")
+    if args.tilt_deg is not None and not args.new_pass:
+        return _fail("--tilt-deg mounts the object of a new pass: use it with --new-pass")
     if args.rescan is not None:
         args.resume = True
-    if args.resume:
+    if args.resume or args.new_pass:
         session = Session.open(out)
         spec, rig_path = session_rig_spec(session, args.rig)
         protocol = session.protocol
+        if args.new_pass:
+            new_pass = _plan_new_pass(session, spec, args)
+            if new_pass is None:
+                return 2
     else:
         protocol = get_protocol(args.protocol)
         if args.views < 1:
@@ -155,7 +187,7 @@ def _cmd_scan(args: argparse.Namespace) -> int:
     report = None
     try:
         with rig:
-            if not args.resume:
+            if not (args.resume or args.new_pass):
                 calib = session_calibration(rig)
                 if tuple(calib.camera.size) != tuple(rig.camera.resolution):
                     return _fail(f"the calibration is for a {calib.camera.size[0]}x"
@@ -174,6 +206,8 @@ def _cmd_scan(args: argparse.Namespace) -> int:
                     session.manifest["reference_plane"] = rig.scene.reference_plane_parameters(
                         float(protocol.periods_px[-1]))
                     session.save_manifest()
+            elif args.new_pass:
+                print(new_pass)
             else:
                 if args.rescan is not None:
                     removed = session.discard_view(args.rescan)
@@ -468,6 +502,13 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--rescan", type=int, default=None, metavar="VIEW",
                    help="capture view VIEW of OUTPUT again, replacing its frames and "
                         "discarding its results")
+    s.add_argument("--new-pass", action="store_true",
+                   help="add a turntable pass to the existing session OUTPUT: --views views "
+                        "--step-deg apart, the object tilted or turned over (its underside "
+                        "and top measured); process and stitch register the passes together")
+    s.add_argument("--tilt-deg", type=float, default=None,
+                   help="virtual rig only, with --new-pass: tilt the object by this many "
+                        "degrees about the horizontal x axis for the pass (default: 0)")
     s.add_argument("--quiet", action="store_true", help="no progress bar")
     s.set_defaults(func=cmd_scan)
 

@@ -330,6 +330,10 @@ class MainWindow(QMainWindow):
                           lambda: p.process(redo=True))
         self._work_action(c, "rescan", "Rescan the selected view", lambda: p.rescan(),
                           p.rescan_button)
+        # a second turntable ring, the object tilted or turned over (its top and underside)
+        self.new_pass_action = self._action(c, "New pass...", p.ask_new_pass,
+                                            tip="capture another ring of views with the object "
+                                                "tilted or turned over")
         self._work_action(c, "model", "Stitch + mesh", lambda: p.build_model(), p.model_button)
         self._work_action(c, "live", "Live preview", p.live_button.click, p.live_button)
         self._work_action(c, "cancel", "Cancel the running work", p.cancel, p.cancel_button)

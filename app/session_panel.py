@@ -31,6 +31,8 @@ from PySide6.QtCore import QPointF, QRectF, Qt, QThread, QTimer, Signal
 from PySide6.QtGui import QColor, QFont, QPainter, QPen
 from PySide6.QtWidgets import (
     QComboBox,
+    QDialog,
+    QDialogButtonBox,
     QDoubleSpinBox,
     QFileDialog,
     QFormLayout,
@@ -50,6 +52,7 @@ from fringescan.processing.progress import Progress, SubProgress, ensure_progres
 
 __all__ = [
     "CaptureSettings",
+    "NewPassDialog",
     "ProcessWorker",
     "SessionPanel",
     "ViewRing",
@@ -269,7 +272,8 @@ def views_text(views: list[int] | tuple[int, ...]) -> str:
 def capture_views(session_path: str | os.PathLike, settings: CaptureSettings,
                   progress: Progress | None = None, views: list[int] | None = None,
                   rescan: bool = False,
-                  on_view: Callable[[int, str], None] | None = None) -> list[int]:
+                  on_view: Callable[[int, str], None] | None = None,
+                  new_pass: Mapping | None = None) -> list[int]:
     """Capture turntable views into a session folder (as ``fringescan scan``).
 
     The rig is ``settings.rig`` (a rig file) or the virtual rig; the frames go
@@ -290,6 +294,10 @@ def capture_views(session_path: str | os.PathLike, settings: CaptureSettings,
         Capture the given views again even if complete (their results are removed).
     on_view : callable, optional
         ``on_view(index, "captured")`` after each view (called on the capturing thread).
+    new_pass : mapping, optional
+        ``{"views": n, "step_deg": s, "tilt_deg": t}``: first append a new
+        turntable pass to the existing session (as ``scan --new-pass``;
+        ``tilt_deg`` for the virtual rig only) and capture its views.
 
     Returns
     -------
@@ -318,6 +326,9 @@ def capture_views(session_path: str | os.PathLike, settings: CaptureSettings,
         protocol = session.protocol
         if "rig" not in dev and "exposure_ms" in dev:  # sessions from before rig files
             spec["camera"]["exposure_ms"] = float(dev["exposure_ms"])
+    elif new_pass is not None:
+        raise ValueError(f"{root} holds no session yet: capture the first pass, then add a "
+                         "new pass to it")
     else:
         if settings.views < 1:
             raise ValueError(f"the number of views must be at least 1, got {settings.views}")
@@ -343,6 +354,13 @@ def capture_views(session_path: str | os.PathLike, settings: CaptureSettings,
                 angles_deg=[i * float(settings.step_deg) for i in range(int(settings.views))],
                 camera_bit_depth=rig.camera.bit_depth, device=rig.describe())
         specs = protocol.frames()
+        if new_pass is not None:
+            from fringescan.devices.capture import plan_pass
+
+            views = plan_pass(session, spec, views=int(new_pass["views"]),
+                              step_deg=float(new_pass["step_deg"]),
+                              tilt_deg=new_pass.get("tilt_deg"))
+            progress.update(0.0, f"pass {session.views[-1]['pass']}: views {views_text(views)}")
         if views is None:
             views = [v for v in session.view_indices
                      if rescan or not all(session.frame_done(v, i) for i in range(len(specs)))]
@@ -360,8 +378,10 @@ def capture_views(session_path: str | os.PathLike, settings: CaptureSettings,
                     if session.frame_done(v, i):
                         session.frame_path(v, i).unlink()
                 entry["status"] = "missing"
+        # the New pass dialog had the person remount the object before it started
+        ask = (lambda message: True) if new_pass is not None else None
         report = capture_session(session, rig, protocol=protocol, views=list(views),
-                                 progress=progress, on_view=on_view)
+                                 progress=progress, on_view=on_view, ask=ask)
     progress.update(1.0, f"captured {len(views)} views: {report.summary()}")
     return list(views)
 
@@ -641,12 +661,17 @@ class ViewRing(QWidget):
         self.angles: dict[int, float] = {}
         self.states: dict[int, str] = {}
         self.reasons: dict[int, str] = {}
+        #: the turntable pass of each view (absent: 0); pass N is drawn on a circle 0.6**N as big
+        self.passes: dict[int, int] = {}
         self.selected: int | None = None
         self.setMouseTracking(True)
 
-    def set_views(self, angles: Mapping[int, float], states: Mapping[int, str]) -> None:
-        """Show views ``{index: angle_deg}`` with states ``{index: state}``."""
+    def set_views(self, angles: Mapping[int, float], states: Mapping[int, str],
+                  passes: Mapping[int, int] | None = None) -> None:
+        """Show views ``{index: angle_deg}`` with states ``{index: state}`` and their
+        turntable passes ``{index: pass}`` (default: all pass 0, one circle)."""
         self.angles = dict(angles)
+        self.passes = {v: int(p) for v, p in (passes or {}).items() if v in self.angles}
         self.states = {v: states.get(v, "missing") for v in self.angles}
         self.reasons = {v: r for v, r in self.reasons.items() if v in self.angles}
         if self.selected not in self.angles:
@@ -669,20 +694,32 @@ class ViewRing(QWidget):
         w, h = self.width(), self.height() - self._LEGEND_PX
         return QPointF(w / 2, self._LEGEND_PX + h / 2), 0.38 * max(min(w, h), 40)
 
+    def pass_radius(self, number: int) -> float:
+        """Radius of the circle of a turntable pass (pass 0 outermost)."""
+        return self._circle()[1] * 0.6 ** int(number)
+
     def _centres(self) -> dict[int, QPointF]:
-        c, r = self._circle()
-        # angle 0 at the top, counter-clockwise as the turntable turns seen from above
-        return {v: c + QPointF(-r * math.sin(math.radians(a)), -r * math.cos(math.radians(a)))
-                for v, a in self.angles.items()}
+        c, _ = self._circle()
+        out = {}
+        for v, a in self.angles.items():
+            r = self.pass_radius(self.passes.get(v, 0))
+            # angle 0 at the top, counter-clockwise as the turntable turns seen from above
+            out[v] = c + QPointF(-r * math.sin(math.radians(a)), -r * math.cos(math.radians(a)))
+        return out
 
     def paintEvent(self, event: Any) -> None:  # noqa: D102
         p = QPainter(self)
         p.setRenderHint(QPainter.Antialiasing)
         c, r = self._circle()
         p.setPen(QPen(QColor("#888888"), 1, Qt.DashLine))
-        p.drawEllipse(c, r, r)
+        for number in sorted(set(self.passes.values()) | {0}):
+            rp = self.pass_radius(number)
+            p.drawEllipse(c, rp, rp)
         p.setFont(QFont("Sans", 8))
-        n = len(self.angles)
+        # the fullest circle sets the marker size, so the markers of one ring never overlap
+        per = [sum(1 for v in self.angles if self.passes.get(v, 0) == k)
+               / self.pass_radius(k) * r for k in set(self.passes.values()) | {0}]
+        n = max(per, default=len(self.angles))
         rad = max(6.0, min(16.0, math.pi * r / max(n, 1) * 0.8))
         for v, at in self._centres().items():
             p.setPen(QPen(QColor("#ffd54a") if v == self.selected else QColor("#202020"),
@@ -723,11 +760,67 @@ class ViewRing(QWidget):
             self.setToolTip("")
         else:
             state = STATE_LABELS.get(self.states.get(v, "missing"), "missing")
-            text = f"view {v} at {self.angles[v]:g}\u00b0: {state}"
+            number = self.passes.get(v, 0)
+            text = (f"view {v} at {self.angles[v]:g}\u00b0"
+                    + (f" (pass {number})" if number else "") + f": {state}")
             reason = self.reasons.get(v, "")
             if reason:  # the reason names the view too: say it once
                 text += "\n" + re.sub(rf"^view {v}: ", "", reason)
             self.setToolTip(text)
+
+
+# --------------------------------------------------------------------------- new pass
+NEW_PASS_TEXT = (
+    "A new pass is a second ring of views of the same object, standing another way on the "
+    "turntable: tilt it or lay it on its side (turn it over for the underside), so that the "
+    "top and the underside are measured instead of filled. Stitch + mesh registers the "
+    "passes to each other.")
+
+
+class NewPassDialog(QDialog):
+    """Asks how the new pass is captured: views, step, and (virtual rig) the object's tilt."""
+
+    def __init__(self, parent: QWidget | None = None, *, virtual: bool = True,
+                 number: int = 1, views: int = 6, step_deg: float = 60.0,
+                 tilt_deg: float = 60.0) -> None:
+        super().__init__(parent)
+        self.setWindowTitle(f"New pass {number}")
+        text = QLabel(NEW_PASS_TEXT + ("" if virtual else
+                                       "\n\nTurn the object over or tilt it now, then press OK."))
+        text.setWordWrap(True)
+        self.views = QSpinBox()
+        self.views.setRange(1, 360)
+        self.views.setValue(int(views))
+        self.step = QDoubleSpinBox()
+        self.step.setRange(0.0, 360.0)
+        self.step.setValue(float(step_deg))
+        self.step.setSuffix("\u00b0")
+        self.tilt = QDoubleSpinBox()
+        self.tilt.setRange(-180.0, 180.0)
+        self.tilt.setValue(float(tilt_deg) if virtual else 0.0)
+        self.tilt.setSuffix("\u00b0")
+        self.tilt.setEnabled(virtual)
+        self.tilt.setToolTip("virtual rig: the object turned about the horizontal x axis "
+                             "through the turntable axis" if virtual else
+                             "a real rig: you tilt the object by hand")
+        form = QFormLayout()
+        form.addRow("views", self.views)
+        form.addRow("step", self.step)
+        form.addRow("tilt (virtual rig)", self.tilt)
+        box = QDialogButtonBox(QDialogButtonBox.Ok | QDialogButtonBox.Cancel)
+        box.accepted.connect(self.accept)
+        box.rejected.connect(self.reject)
+        lay = QVBoxLayout(self)
+        lay.addWidget(text)
+        lay.addLayout(form)
+        lay.addWidget(box)
+        self.virtual = virtual
+
+    def values(self) -> dict:
+        """``{"views", "step_deg", "tilt_deg"}`` as :func:`capture_views` takes them
+        (``tilt_deg`` None on a real rig)."""
+        return {"views": int(self.views.value()), "step_deg": float(self.step.value()),
+                "tilt_deg": float(self.tilt.value()) if self.virtual else None}
 
 
 # --------------------------------------------------------------------------- the panel
@@ -842,6 +935,10 @@ class SessionPanel(QWidget):
         self.process_button.clicked.connect(lambda: self.process())
         self.rescan_button.clicked.connect(lambda: self.rescan())
         self.model_button.clicked.connect(lambda: self.build_model())
+        self.new_pass_button = QPushButton("New pass...")
+        self.new_pass_button.setToolTip("another ring of views with the object tilted or turned "
+                                        "over: its top and underside measured, not filled")
+        self.new_pass_button.clicked.connect(lambda: self.ask_new_pass())
         self.cancel_button.clicked.connect(self.cancel)
         self.progress = QProgressBar()
         self.progress.setRange(0, 1000)
@@ -874,7 +971,8 @@ class SessionPanel(QWidget):
         # two columns: the panel stays narrow enough for a 1280 px screen beside the 3D view
         buttons = QGridLayout()
         for k, b in enumerate((self.capture_button, self.process_button, self.rescan_button,
-                               self.model_button, self.live_button, self.cancel_button)):
+                               self.model_button, self.live_button, self.new_pass_button,
+                               self.cancel_button)):
             buttons.addWidget(b, k // 2, k % 2)
         lay = QVBoxLayout(self)
         lay.addLayout(form)
@@ -1006,7 +1104,8 @@ class SessionPanel(QWidget):
         self.folder.setText(self.session_path)
         # views off the turntable (a pose, a cloud, no angle) sit at 0 on the ring
         self.ring.set_views({int(v["index"]): float(v.get("angle_deg") or 0.0) for v in s.views},
-                            view_states(path))
+                            view_states(path),
+                            {int(v["index"]): int(v.get("pass", 0)) for v in s.views})
         self.ring.reasons = view_reasons(path)
         proto = s.manifest.get("protocol", {}).get("name")
         if proto:
@@ -1082,6 +1181,47 @@ class SessionPanel(QWidget):
             return False
         self.ring.set_state(view, "missing")
         return self.capture(views=[view], rescan=True)
+
+    def new_pass_dialog(self) -> NewPassDialog | None:
+        """The dialog of "New pass..." for the open session (None, said, without one)."""
+        from fringescan.app.cli import session_rig_spec
+        from fringescan.processing.session import Session, SessionError
+
+        path = self._folder()
+        if path is None:
+            return None
+        try:
+            s = Session.open(path)
+            spec, _ = session_rig_spec(s)
+        except (SessionError, ValueError) as exc:
+            self._say(f"New pass needs a captured session: {exc}", error=True)
+            return None
+        number = max((int(v.get("pass", 0)) for v in s.views), default=-1) + 1
+        return NewPassDialog(self, virtual=spec.get("scene") is not None, number=number)
+
+    def ask_new_pass(self) -> bool:
+        """Session > New pass...: the dialog, then :meth:`new_pass` with what it says."""
+        dialog = self.new_pass_dialog()
+        if dialog is None or dialog.exec() != QDialog.Accepted:
+            return False
+        return self.new_pass(**dialog.values())
+
+    def new_pass(self, views: int = 6, step_deg: float = 60.0,
+                 tilt_deg: float | None = None) -> bool:
+        """Capture a new turntable pass into the open session on a worker thread."""
+        path = self._folder()
+        if path is None:
+            return False
+        if not (Path(path) / "session.json").is_file():
+            self._say("New pass adds a ring to a captured session: capture the first pass "
+                      "first", error=True)
+            return False
+        self.session_path = path
+        self._say(f"capturing a new pass of {views} views...")
+        return self._start("capture", {"session_path": path, "settings": self.settings(),
+                                       "new_pass": {"views": int(views),
+                                                    "step_deg": float(step_deg),
+                                                    "tilt_deg": tilt_deg}})
 
     def process(self, views: list[int] | None = None, redo: bool = False) -> bool:
         """Process captured views in the worker process with the editor's graph or the built-in one.
@@ -1166,7 +1306,7 @@ class SessionPanel(QWidget):
 
     def _work_buttons(self) -> tuple:
         return (self.capture_button, self.process_button, self.rescan_button,
-                self.model_button)
+                self.model_button, self.new_pass_button)
 
     def cancel(self) -> None:
         """Ask the running capture or processing to stop."""

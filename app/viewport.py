@@ -99,7 +99,7 @@ def cloud_in_object_frame(points: np.ndarray, angle_deg: float, axis_point: np.n
 
 
 def scale_bar_title(key: str, unit: str = "") -> str:
-    """A scale-bar title on two lines (the name, then the unit), so a narrow bar shows it whole.
+    r"""A scale-bar title on two lines (the name, then the unit), so a narrow bar shows it whole.
 
     Examples
     --------

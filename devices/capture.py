@@ -18,7 +18,10 @@ it to settle; per pattern it
 A cancelled or interrupted capture keeps every frame already written; the
 session's ``--resume`` and ``--rescan`` continue it with the same loop. The
 exposure follows Table 4.1 for the projector bit depth when the rig asks for
-it (``capture.exposure_ms: table``).
+it (``capture.exposure_ms: table``). A session's second turntable pass
+(:func:`plan_pass`: the object tilted or turned over, views with ``"pass": N``)
+is captured by the same loop: a virtual scene is mounted with the pass's tilt,
+a person is asked to remount the object before the pass's first view.
 """
 
 from __future__ import annotations
@@ -33,7 +36,7 @@ import numpy as np
 from fringescan.devices.base import DeviceError, DeviceTimeout, Frame
 
 __all__ = ["CaptureError", "CaptureReport", "FrameCheckError", "capture_session", "check_frame",
-           "choose_exposure"]
+           "choose_exposure", "plan_pass"]
 
 
 class CaptureError(DeviceError):
@@ -293,6 +296,8 @@ def capture_session(session: Any, rig: Any, *, protocol: Any = None,
             frames = [i for i in range(n) if not session.frame_done(v, i)]
             if not frames:
                 continue
+            if v != "reference":  # the object as this view's pass has it mounted
+                _mount_for_pass(session, rig, entry, fresh=len(frames) == n, ask=ask)
             if v == "reference":
                 if tt is not None:  # the reference plane is measured at angle 0
                     tt.rotate_to(0.0)
@@ -418,6 +423,93 @@ def _take(rig, pattern, spec, key, view, i, shape, bits, previous, report):
     name = f"view {view} frame {i} ({spec.kind}" + (
         f" P{spec.period_px:g} step {spec.step}" if spec.kind == "fringe" else "") + ")"
     raise CaptureError(f"{name} failed {opts.retries + 1} times: {last_error}")
+
+
+def plan_pass(session: Any, rig_spec: dict, *, views: int, step_deg: float,
+              tilt_deg: float | None = None) -> list[int]:
+    """Append a new turntable pass to a session (the object tilted or turned over); its views.
+
+    The command line's ``scan --new-pass`` and the window's "New pass..." both
+    plan through here; :func:`capture_session` then captures the new views
+    (a virtual scene mounted with the pass's tilt; on a real rig the person is
+    asked to turn the object over before the pass's first view).
+
+    Parameters
+    ----------
+    session : fringescan.processing.session.Session
+    rig_spec : dict
+        The rig that captures (a ``scene`` section makes it virtual).
+    views : int
+        Views of the pass, ``step_deg`` apart from 0.
+    tilt_deg : float, optional
+        Virtual rig only: the object's tilt about its mount axis (default 0).
+
+    Returns
+    -------
+    list of int
+        The indices of the new views.
+
+    Raises
+    ------
+    ValueError
+        Fewer than one view, a tilt on a real rig, or a tilt outside -180 .. 180 (by name).
+    SessionError
+        See :meth:`~fringescan.processing.session.Session.append_pass`.
+    """
+    import math
+
+    if int(views) < 1:
+        raise ValueError("--views must be at least 1 (the views of the new pass)")
+    virtual = rig_spec.get("scene") is not None
+    if tilt_deg is not None and not virtual:
+        raise ValueError("--tilt-deg mounts the virtual rig's object; on a real rig tilt or "
+                         "turn the object over by hand (you are asked to confirm before the "
+                         "pass)")
+    tilt = 0.0 if tilt_deg is None else float(tilt_deg)
+    if not (math.isfinite(tilt) and abs(tilt) <= 180):
+        raise ValueError(f"--tilt-deg must be a finite angle within -180 .. 180, got {tilt:g}")
+    if virtual:
+        info = {"virtual_tilt_deg": tilt,
+                "note": f"virtual rig: object tilted by {tilt:g} deg about its mount's axis"}
+    else:
+        info = {"note": "object tilted or turned over by hand"}
+    session.append_pass([k * float(step_deg) for k in range(int(views))], info=info)
+    return [int(v["index"]) for v in session.views[-int(views):]]
+
+
+def _pass_info(session: Any, number: int) -> dict:
+    for p in session.manifest.get("passes") or []:
+        if int(p.get("pass", -1)) == number:
+            return p
+    return {}
+
+
+def _mount_for_pass(session: Any, rig: Any, entry: dict, *, fresh: bool, ask) -> None:
+    """Mount the object as the view's pass says: the virtual scene's tilt, or a person.
+
+    A virtual scene takes the pass's ``virtual_tilt_deg`` (and
+    ``virtual_tilt_axis``), else its own configured mount. On a real rig the
+    person turns the object over once, before the first frame of a pass
+    other than 0 (``ask``; False stops the capture).
+    """
+    number = int(entry.get("pass", 0))
+    info = _pass_info(session, number)
+    scene = rig.scene
+    if scene is not None and hasattr(scene, "set_object_tilt"):
+        tilt = info.get("virtual_tilt_deg", scene.config.object_tilt_deg)
+        scene.set_object_tilt(float(tilt), info.get("virtual_tilt_axis",
+                                                     scene.config.object_tilt_axis))
+        return
+    if scene is not None or number == 0 or not fresh:
+        return
+    first = min(v["index"] for v in session.views if int(v.get("pass", 0)) == number)
+    if entry["index"] != first:
+        return
+    note = info.get("note")
+    if ask is None or not ask(f"Pass {number}: tilt or turn the object over on the turntable"
+                              + (f" ({note})" if note else "") + ", then confirm"):
+        raise CaptureError(f"the object was not remounted for pass {number}; the capture "
+                           "stopped (continue with --resume)")
 
 
 def _prepare_reference(rig, ask) -> None:

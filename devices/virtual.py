@@ -123,6 +123,14 @@ class RigConfig:
         ``f_px`` (default ``camera_f_px``) and ``size`` (default ``camera_size``);
         same sensor (bits, noise) as camera 1. Left out of :meth:`to_dict` when
         None, so one-camera rigs are described exactly as before.
+    object_tilt_deg : float
+        How the object is mounted on the turntable: turned by this angle about
+        ``object_tilt_axis`` through the turntable axis point before the
+        turntable turns it (a second pass with the sculpture tilted or laid on
+        its side). 0 (default): upright, and left out of :meth:`to_dict`.
+    object_tilt_axis : (3,) floats
+        The horizontal tilt axis, default (1, 0, 0) (the camera's x axis at
+        turntable angle 0); left out of :meth:`to_dict` while it is the default.
 
     Raises
     ------
@@ -158,6 +166,8 @@ class RigConfig:
     turntable_axis_point_mm: tuple[float, float, float] = (0.0, 0.0, 1100.0)
     turntable_axis_direction: tuple[float, float, float] = (0.0, -1.0, 0.0)
     second_camera: dict | None = None
+    object_tilt_deg: float = 0.0
+    object_tilt_axis: tuple[float, float, float] = (1.0, 0.0, 0.0)
 
     def __post_init__(self) -> None:
         for name in ("camera_size", "projector_size"):
@@ -166,13 +176,19 @@ class RigConfig:
                 raise ValueError(f"{name} must be a positive (width, height), got {v}")
             setattr(self, name, v)
         for name in ("projector_center_mm", "projector_target_mm", "turntable_axis_point_mm",
-                     "turntable_axis_direction"):
+                     "turntable_axis_direction", "object_tilt_axis"):
             v = tuple(float(x) for x in getattr(self, name))
             if len(v) != 3 or not np.all(np.isfinite(v)):
                 raise ValueError(f"{name} must be 3 finite floats, got {v}")
             setattr(self, name, v)
         if np.linalg.norm(self.turntable_axis_direction) == 0:
             raise ValueError("turntable_axis_direction must be non-zero")
+        if np.linalg.norm(self.object_tilt_axis) == 0:
+            raise ValueError("object_tilt_axis must be non-zero, e.g. [1, 0, 0]")
+        tilt = float(self.object_tilt_deg)
+        if not np.isfinite(tilt) or abs(tilt) > 180:
+            raise ValueError(f"object_tilt_deg must be finite, within -180 .. 180, got {tilt}")
+        self.object_tilt_deg = tilt
         for name in ("camera_f_px", "projector_f_px", "projector_gamma", "full_well_e",
                      "exposure_ms", "white_level"):
             v = float(getattr(self, name))
@@ -223,9 +239,15 @@ class RigConfig:
         return out
 
     def to_dict(self) -> dict:
-        """Plain-JSON form (lists for tuples); ``second_camera`` only when there is one."""
+        """Plain-JSON form (lists for tuples); ``second_camera`` and the object mount
+        (``object_tilt_deg``, ``object_tilt_axis``) only when they are not the defaults."""
         d = {k: (list(v) if isinstance(v, tuple) else v)
              for k, v in dataclasses.asdict(self).items()}
+        # The mount keys appear only when used, so upright rigs are described as before.
+        if d["object_tilt_deg"] == 0.0:
+            del d["object_tilt_deg"]
+        if tuple(d["object_tilt_axis"]) == (1.0, 0.0, 0.0):
+            del d["object_tilt_axis"]
         if d["second_camera"] is None:
             del d["second_camera"]
         else:
@@ -514,6 +536,8 @@ class VirtualRig:
             self._cameras.append(PinholeModel.from_fov(sc["size"], sc["f_px"], R=R2, t=t2))
         self._angle_deg = 0.0
         self._views: OrderedDict[tuple[float, int], _View] = OrderedDict()
+        self._tilt_deg = self.config.object_tilt_deg
+        self._tilt_axis = self.config.object_tilt_axis
 
     # --- models and poses -------------------------------------------------
     @property
@@ -583,12 +607,42 @@ class VirtualRig:
         """Current turntable angle (degrees)."""
         return self._angle_deg
 
+    @property
+    def object_tilt_deg(self) -> float:
+        """How far the object is tilted on its mount now (degrees; see :meth:`set_object_tilt`)."""
+        return self._tilt_deg
+
+    def set_object_tilt(self, tilt_deg: float, axis: Any = None) -> None:
+        """Mount the object tilted by ``tilt_deg`` about ``axis`` (default: the config's).
+
+        The tilt turns the object about a horizontal axis through the turntable
+        axis point, before the turntable turns it: a second pass with the
+        object laid over. :meth:`turntable_pose` and the ground truth follow.
+
+        Examples
+        --------
+        >>> rig = VirtualRig("plane", RigConfig(camera_size=(8, 8)))
+        >>> rig.set_object_tilt(90)
+        >>> (rig.turntable_pose(0) @ [0, 0, 100.0, 1]).round(9).tolist()
+        [0.0, -100.0, 1100.0, 1.0]
+        """
+        t = float(tilt_deg)
+        if not np.isfinite(t) or abs(t) > 180:
+            raise ValueError(f"tilt_deg must be finite, within -180 .. 180, got {tilt_deg!r}")
+        a = self._tilt_axis if axis is None else tuple(float(x) for x in axis)
+        if len(a) != 3 or not np.all(np.isfinite(a)) or np.linalg.norm(a) == 0:
+            raise ValueError(f"the tilt axis must be 3 finite floats, not all 0, got {axis!r}")
+        if (t, a) != (self._tilt_deg, self._tilt_axis):
+            self._views.clear()  # the cached renders were of the other mount
+        self._tilt_deg, self._tilt_axis = t, a
+
     def turntable_pose(self, angle_deg: float) -> np.ndarray:
         """Object-to-world transform ``(4, 4)`` at a turntable angle.
 
-        ``X_world = R X_object + c`` with ``R`` the rotation by ``angle_deg``
+        ``X_world = R M X_object + c`` with ``R`` the rotation by ``angle_deg``
         about the axis direction (positive = counter-clockwise seen from above
-        for the default axis (0, -1, 0)) and ``c`` the axis point.
+        for the default axis (0, -1, 0)), ``M`` the object's mount tilt
+        (identity when upright, :meth:`set_object_tilt`) and ``c`` the axis point.
 
         Examples
         --------
@@ -601,6 +655,8 @@ class VirtualRig:
             raise ValueError(f"angle_deg must be finite, got {angle_deg!r}")
         T = np.eye(4)
         T[:3, :3] = rotation_about_axis(self.config.turntable_axis_direction, a)
+        if self._tilt_deg != 0.0:  # upright stays bit-identical to the rig without a mount
+            T[:3, :3] = T[:3, :3] @ rotation_about_axis(self._tilt_axis, self._tilt_deg)
         T[:3, 3] = self.config.turntable_axis_point_mm
         return T
 

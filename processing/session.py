@@ -741,6 +741,88 @@ class Session:
         self.save_manifest()
         return removed
 
+    @property
+    def passes(self) -> list[int]:
+        """The turntable passes of the views, in order (a view without ``pass`` is pass 0)."""
+        return sorted({int(v.get("pass", 0)) for v in self.views})
+
+    def append_pass(self, angles_deg: Iterable[float], *, info: dict | None = None) -> int:
+        """Plan a new turntable pass: a ring of views appended to the session; returns its number.
+
+        The new views continue the indices and the ``view_NNN`` folders, carry
+        ``"pass": N`` (N = 1 + the largest pass so far) and the session's
+        protocol frames; ``passes`` gets an entry ``{"pass": N, **info}`` (e.g.
+        ``note``, or ``virtual_tilt_deg`` for the virtual rig's mount). Without
+        ``axis_point``/``axis_direction`` or ``"axis": null`` in ``info`` the
+        pass uses the calibration's turntable axis (the table stays; only the
+        object moved). The manifest is saved; capture the frames as usual.
+
+        Parameters
+        ----------
+        angles_deg : iterable of float
+            Turntable angle of each new view (degrees).
+        info : dict, optional
+            Extra keys of the pass's ``passes`` entry.
+
+        Raises
+        ------
+        SessionError
+            A session of point clouds (no camera to capture with), no angle or a
+            non-finite one, or a pass still missing frames (finish it first,
+            with the command in the message).
+
+        Examples
+        --------
+        >>> import tempfile
+        >>> from fringescan.devices.virtual import RigConfig, VirtualRig
+        >>> from fringescan.processing.patterns import get_protocol
+        >>> rig = VirtualRig("plane", RigConfig(camera_size=(8, 8)))
+        >>> calib = Calibration(rig.camera_model(), rig.projector_model())
+        >>> s = Session.create(tempfile.mkdtemp(), protocol=get_protocol("demo"),
+        ...                    calibration=calib, angles_deg=[], camera_bit_depth=14)
+        >>> s.append_pass([0, 120, 240], info={"note": "upright"})
+        0
+        >>> [(v["index"], v["folder"], v["pass"]) for v in s.views][1:]
+        [(1, 'view_001', 0), (2, 'view_002', 0)]
+        >>> try:  # nothing captured yet
+        ...     s.append_pass([0, 180])
+        ... except SessionError as exc:
+        ...     print(str(exc).split(": ")[0].split(" is ")[-1])
+        not finished (42 frames missing)
+        """
+        if "camera" not in self.manifest:
+            raise SessionError(f"{self.root} is a session of point clouds: there is no camera "
+                               "to capture a new pass with; add the pass's clouds as views "
+                               "with \"pass\": N in session.json")
+        angles = [float(a) for a in angles_deg]
+        if not angles:
+            raise SessionError("a new pass needs at least one view (--views 1 or more)")
+        if not all(math.isfinite(a) for a in angles):
+            raise SessionError(f"the angles of a new pass must be finite, got {angles}")
+        unfinished = sorted({int(v.get("pass", 0)) for v in self.views
+                             if self.missing_frames(v["index"])})
+        if unfinished:
+            n = sum(len(self.missing_frames(v["index"])) for v in self.views)
+            raise SessionError(
+                f"pass {unfinished[0]} of {self.root} is not finished ({n} frames missing): "
+                f"finish it first with `fringescan scan {self.root} --resume`")
+        number = max(self.passes, default=-1) + 1
+        frames = [frame_spec_dict(s) for s in self.protocol.frames()]
+        start = max(self.view_indices, default=-1) + 1
+        used = {v["folder"] for v in self.views}
+        for k, a in enumerate(angles):
+            index = start + k
+            folder = f"view_{index:03d}"
+            if folder in used or (self.root / folder).exists():
+                raise SessionError(f"{self.root / folder} already exists but is not a view of "
+                                   "the manifest: move it away before adding a pass")
+            entry = _view_entry(index, a, folder, frames)
+            entry["pass"] = number
+            self.views.append(entry)
+        self.manifest.setdefault("passes", []).append({"pass": number, **dict(info or {})})
+        self.save_manifest()
+        return number
+
     def missing_frames(self, view: int | str | None = None) -> list[Path]:
         """Paths of planned frames that are not on disk (all views if ``view`` is None)."""
         views = [self._view(view)] if view is not None else list(self.views)

@@ -201,3 +201,40 @@ def test_duplicated_view_is_named_and_left_out(ten):
     deg, _ = pose_errors(names[:6], res.poses[:6], conf)
     assert all(x["merged"] for x in res.diagnostics[:6])
     assert deg.max() <= 0.5
+
+
+def test_ten_scans_mesh_against_bun_zipper_by_area_both_ways(ten, natural):
+    """The mesh of the ten registered scans within 0.5 mm RMS of bun_zipper above the base.
+
+    Both surfaces are sampled uniformly by area (processing.meshing.surface_distance), both
+    ways, above the base: the scans never saw the bunny's underside (bun_zipper is open
+    there and Poisson closes it), so triangles within 5 mm of the lowest reference point are
+    left out of both. 0.5 mm is the issue's target: the scans' own noise is 0.1-0.2 mm RMS
+    and Poisson at depth 9 over the ~150 mm bunny has 0.3 mm cells.
+    """
+    import open3d as o3d
+
+    from fringescan.processing.meshing import Mesh, fuse_views, poisson_mesh, surface_distance
+
+    root, views, conf, rendered = ten
+    res = natural
+    merged = [d["merged"] for d in res.diagnostics]
+    pts, nrm, _ = fuse_views(views, res.poses, merged)
+    mesh, _ = poisson_mesh(pts, nrm, depth=9, density_quantile=0.02, voxel_mm=0.5)
+    k0 = NAMES.index("bun000")
+    to_world = conf["bun000"] @ np.linalg.inv(res.poses[k0])
+    ref = o3d.io.read_triangle_mesh(str(root / "reconstruction" / "bun_zipper.ply"))
+    rv, rt = np.asarray(ref.vertices) * 1000.0, np.asarray(ref.triangles)
+    mv = transform_points(to_world, mesh.vertices)
+    base = rv[:, 1].min() + 5.0  # the bunny stands along +y in the Stanford frame
+
+    def above(v, t):
+        return Mesh(v, t[v[t].mean(axis=1)[:, 1] > base])
+
+    r = surface_distance(above(mv, mesh.triangles), above(rv, rt), 200_000, rng=0)
+    a, b = r["mesh_to_reference"], r["reference_to_mesh"]
+    print(f"\nten-scan mesh vs bun_zipper above the base (rendered: {rendered or 'none'}): "
+          f"mesh->ref RMS {a['rms_mm']:.3f} mm p95 {a['p95_mm']:.3f}; ref->mesh RMS "
+          f"{b['rms_mm']:.3f} mm p95 {b['p95_mm']:.3f}; both {r['rms_mm']:.3f} mm")
+    assert r["rms_mm"] < 0.5
+    assert a["rms_mm"] < 0.5 and b["rms_mm"] < 0.5
