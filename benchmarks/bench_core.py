@@ -200,6 +200,8 @@ def kernels_at_the_floor(rng: np.random.Generator, u_p: np.ndarray, repeat: int)
     px = H * W
     f8 = 8 * px
     rows = []  # (name, kernel Timing, floor ms, floor how, peer name, peer Timing, accuracy)
+    # Why a kernel stays above 2x its floor, printed beside it when it does (by row name).
+    why = {}
 
     def wrap_err(a, b):
         return float(np.nanmax(np.abs(np.angle(np.exp(1j * (a - b))))))
@@ -220,6 +222,9 @@ def kernels_at_the_floor(rng: np.random.Generator, u_p: np.ndarray, repeat: int)
                      timeit(lambda s=stack, r=res, a=alpha: phase_fit_residual(s, r, a), repeat),
                      copy_floor((n + 4) * f8, repeat), f"read {n} + 3 maps, write 1",
                      "", None, ""))
+        why[f"{n}-step fit residual (quality figure)"] = (
+            "one polynomial sine and cosine per pixel (vectorised, ~40 flops): compute, "
+            "not memory, at few frames")
         if n == 16:
             sat = 16383.0
             rows.append(("16-step validity mask (modulation, saturation)",
@@ -234,6 +239,10 @@ def kernels_at_the_floor(rng: np.random.Generator, u_p: np.ndarray, repeat: int)
         lambda: phase_from_shifts(ls, shifts), repeat), copy_floor(7 * f8, repeat),
         "read 4 maps, write 3", "", None,
         f"{wrap_err(phase_from_shifts(ls, shifts).wrapped_phase, 2 * np.pi * u_p / 32):.1e} rad"))
+    check = timeit(lambda: np.isfinite(ls).all(), repeat)
+    why["4-step least squares, unequal shifts"] = (
+        f"{check.best:.1f} ms of it is phase_from_shifts's np.isfinite pass over the whole "
+        "stack (phase.py); the equal-step path checks the background map only")
     s32 = (ls[1] - ls[0]).astype(np.float32)
     c32 = (ls[2] - ls[0]).astype(np.float32)
     cv_err = float(np.abs(np.angle(np.exp(1j * (cv2.phase(c32, s32).astype(np.float64)
@@ -267,6 +276,18 @@ def kernels_at_the_floor(rng: np.random.Generator, u_p: np.ndarray, repeat: int)
     rows.append(("normals (organised central differences)", timeit(
         lambda: organized_normals(pts), repeat), copy_floor(6 * f8, repeat),
         "read xyz, write xyz", "Open3D KNN-30 normals", _open3d_normals(pts), ""))
+    why["normals (organised central differences)"] = (
+        "compute: a square root and a division per pixel, and the (x, y, z) rows "
+        "de-interleaved for the vector units")
+    from fringescan.processing._kernels import neighbour_distances_kernel
+
+    dh, dv = np.empty((H, W - 1)), np.empty((H - 1, W))
+    neighbour_distances_kernel(pts, dh, dv)
+    med = timeit(lambda: np.median(np.concatenate([dh[np.isfinite(dh)], dv[np.isfinite(dv)]])),
+                 repeat)
+    why["cleaning (jump filter + grazing, with normals)"] = (
+        f"{med.best:.1f} ms of it is the default jump's np.median of 2.6M neighbour "
+        "distances (geometry.py: masks, copies and a one-thread selection), plus the normals")
     rows.append(("cleaning (jump filter + grazing, with normals)", timeit(
         lambda: discontinuity_mask(pts), repeat),
         copy_floor(3 * f8 * 3 + 2 * f8 + 3 * f8 + px, repeat),
@@ -279,8 +300,10 @@ def kernels_at_the_floor(rng: np.random.Generator, u_p: np.ndarray, repeat: int)
           f"accuracy vs float64 numpy  | floor = ... | peer: best ms")
     for name, t, floor, how, peer, tpeer, acc in rows:
         peer_txt = f"{peer}: {tpeer.best:.1f} ms ({tpeer.best / t.best:.1f}x ours)" if tpeer else ""
+        ratio = t.best / floor.best
+        note = f" | above 2x: {why[name]}" if ratio > 2.0 and name in why else ""
         print(f"{name.ljust(width)}  {t.best:8.1f}  {floor.best:8.1f}  "
-              f"{t.best / floor.best:7.2f}  {acc:<26} | {how} | {peer_txt}")
+              f"{ratio:7.2f}  {acc:<26} | {how} | {peer_txt}{note}")
 
 
 def _open3d_normals(points: np.ndarray) -> Timing | None:

@@ -180,24 +180,93 @@ def phase_kernel(stack, weights, out_phase, out_mod, out_bg):  # pragma: no cove
             out_bg[r, col] = a[col]
 
 
-@njit(parallel=True, cache=True)
+# --------------------------------------------------------------------------- sin, cos
+# Cody-Waite split of pi/2 (fdlibm's PIO2_1, PIO2_1T): k * _PIO2_HI is exact for |k| < 2^20,
+# so the reduced argument keeps ~1e-16 absolute accuracy up to |x| <= SINCOS_POLY_MAX.
+_PIO2_HI = 1.57079632673412561417e+00
+_PIO2_LO = 6.07710050650619224932e-11
+_INV_PIO2 = 2.0 / np.pi
+#: Largest |x| the polynomial sine/cosine take (|k| < 2^20 quadrants); beyond it, libm.
+SINCOS_POLY_MAX = 1.0e5
+
+
+@njit(inline="always", cache=True)
+def sincos_poly(x):  # pragma: no cover - compiled
+    """``(sin x, cos x)`` for ``|x| <= SINCOS_POLY_MAX`` without a libm call (vectorisable).
+
+    ``x = k pi/2 + r`` with ``|r| <= pi/4`` (Cody-Waite), then the Taylor series
+    of sin to ``r^15`` and of cos to ``r^16``: the first omitted terms are
+    ``(pi/4)^17 / 17! = 5e-17`` and ``(pi/4)^18 / 18! = 2e-18``, below double
+    rounding, so the largest error against ``np.sin``/``np.cos`` is a few ulp
+    (``tests/test_kernels.py``). The quadrant ``k mod 4`` picks signs and swaps
+    by selects. NaN in, NaN out.
+    """
+    k = np.rint(x * _INV_PIO2)
+    r = (x - k * _PIO2_HI) - k * _PIO2_LO
+    t = r * r
+    s = -7.647163731819816e-13  # -1/15!
+    s = s * t + 1.6059043836821613e-10  # 1/13!
+    s = s * t - 2.505210838544172e-08  # -1/11!
+    s = s * t + 2.7557319223985893e-06  # 1/9!
+    s = s * t - 1.984126984126984e-04  # -1/7!
+    s = s * t + 8.333333333333333e-03  # 1/5!
+    s = s * t - 1.6666666666666666e-01  # -1/3!
+    s = r + r * t * s
+    c = 4.779477332387385e-14  # 1/16!
+    c = c * t - 1.1470745597729725e-11  # -1/14!
+    c = c * t + 2.08767569878681e-09  # 1/12!
+    c = c * t - 2.755731922398589e-07  # -1/10!
+    c = c * t + 2.48015873015873e-05  # 1/8!
+    c = c * t - 1.388888888888889e-03  # -1/6!
+    c = c * t + 4.1666666666666664e-02  # 1/4!
+    c = c * t - 0.5
+    c = 1.0 + t * c
+    q = k - 4.0 * np.floor(k * 0.25)  # the quadrant 0..3 as a float (NaN for NaN)
+    odd = (q == 1.0) | (q == 3.0)
+    sa = c if odd else s
+    ca = s if odd else c
+    sn = -sa if q >= 2.0 else sa
+    cs = -ca if (q == 1.0) | (q == 2.0) else ca
+    return sn, cs
+
+
+# "contract" lets LLVM fuse a * b + c into one FMA (one rounding instead of two: never less
+# accurate) and nothing else: NaN and inf keep their IEEE meaning, unlike full fastmath.
+@njit(parallel=True, cache=True, fastmath={"contract"})
 def residual_kernel(stack, cos_a, sin_a, phase, mod, bg, out):  # pragma: no cover - compiled
     """``out = sum_k (I_k - a - b cos(phi + alpha_k))^2`` in one pass over the stack.
 
     ``b cos(phi + alpha_k) = (b cos phi) cos alpha_k - (b sin phi) sin alpha_k``:
-    one cosine and one sine per pixel, two multiply-adds per frame. ``stack``
-    (n, H, W) any real dtype; ``phase``, ``mod``, ``bg`` (H, W) float64.
+    one sine and cosine per pixel (:func:`sincos_poly`, vectorised: libm's are
+    scalar calls and took 3/4 of the kernel's time), two multiply-adds per frame.
+    ``stack`` (n, H, W) any real dtype; ``phase``, ``mod``, ``bg`` (H, W) float64.
     """
     n, H, W = stack.shape
     for r in prange(H):
         bc = np.empty(W)
         bs = np.empty(W)
-        acc = np.zeros(W)
+        acc = np.empty(W)
+        big = 0.0
         for col in range(W):
-            b = mod[r, col]
-            bc[col] = b * np.cos(phase[r, col])
-            bs[col] = b * np.sin(phase[r, col])
-        for k in range(n):
+            big = max(big, abs(phase[r, col]))
+        if big <= SINCOS_POLY_MAX:
+            for col in range(W):
+                b = mod[r, col]
+                sn, cs = sincos_poly(phase[r, col])
+                bc[col] = b * cs
+                bs[col] = b * sn
+        else:  # a phase beyond 1e5 rad, inf or NaN: libm's reduction
+            for col in range(W):
+                b = mod[r, col]
+                bc[col] = b * np.cos(phase[r, col])
+                bs[col] = b * np.sin(phase[r, col])
+        ck = cos_a[0]
+        sk = sin_a[0]
+        row = stack[0, r]
+        for col in range(W):
+            e = np.float64(row[col]) - bg[r, col] - bc[col] * ck + bs[col] * sk
+            acc[col] = e * e
+        for k in range(1, n):
             ck = cos_a[k]
             sk = sin_a[k]
             row = stack[k, r]
@@ -228,45 +297,83 @@ def clip_flags_kernel(stack, high, low, use_high, use_low, out):  # pragma: no c
 
 
 # --------------------------------------------------------------------------- organised clouds
-@njit(parallel=True, cache=True)
+@njit(inline="always", cache=True)
+def _deinterleave(p, v, dst):  # pragma: no cover - compiled
+    """Row ``v`` of an (H, W, 3) cloud into ``dst`` (3, W): x, y, z each contiguous."""
+    row = p[v]
+    for u in range(row.shape[0]):
+        dst[0, u] = row[u, 0]
+        dst[1, u] = row[u, 1]
+        dst[2, u] = row[u, 2]
+
+
+@njit(parallel=True, cache=True, fastmath={"contract"})
 def normals_kernel(p, out):  # pragma: no cover - compiled
     """Central-difference normals of an organised cloud, see ``geometry.organized_normals``.
 
     ``p`` (H, W, 3) float64, ``out`` (H, W, 3) float64 (every entry written): the
     interior gets ``(X[v,u+1]-X[v,u-1]) x (X[v+1,u]-X[v-1,u])`` normalised and
     turned towards the origin, NaN where it is degenerate or not finite.
+
+    LLVM does not vectorise the stride-3 (x, y, z) loads, and the square root
+    and divisions are the costly part: each block of rows de-interleaves every
+    input row once into a ring of three contiguous rows, the arithmetic runs
+    branch-free (selects) on those, vectorised, and the result is interleaved
+    back. The former one-loop version was 2.3-2.5x its copy floor.
     """
     H, W, _ = p.shape
-    for v in prange(H):
-        for u in range(W):
-            out[v, u, 0] = np.nan
-            out[v, u, 1] = np.nan
-            out[v, u, 2] = np.nan
-            if v == 0 or u == 0 or v == H - 1 or u == W - 1:
+    nan = np.nan
+    nblocks = min(H, 64)  # a few per core: rows differ little in cost
+    for bi in prange(nblocks):
+        v0 = bi * H // nblocks
+        v1 = (bi + 1) * H // nblocks
+        ring = np.empty((3, 3, W))
+        res = np.empty((3, W))
+        if v0 > 0:
+            _deinterleave(p, v0 - 1, ring[(v0 - 1) % 3])
+        _deinterleave(p, v0, ring[v0 % 3])
+        for v in range(v0, v1):
+            if v == 0 or v == H - 1:
+                for u in range(W):
+                    out[v, u, 0] = nan
+                    out[v, u, 1] = nan
+                    out[v, u, 2] = nan
+                if v + 1 < H:
+                    _deinterleave(p, v + 1, ring[(v + 1) % 3])
                 continue
-            ax = p[v, u + 1, 0] - p[v, u - 1, 0]
-            ay = p[v, u + 1, 1] - p[v, u - 1, 1]
-            az = p[v, u + 1, 2] - p[v, u - 1, 2]
-            bx = p[v + 1, u, 0] - p[v - 1, u, 0]
-            by = p[v + 1, u, 1] - p[v - 1, u, 1]
-            bz = p[v + 1, u, 2] - p[v - 1, u, 2]
-            cx = ay * bz - az * by
-            cy = az * bx - ax * bz
-            cz = ax * by - ay * bx
-            nn = np.sqrt(cx * cx + cy * cy + cz * cz)
-            if not nn > 0.0 or not np.isfinite(nn):
-                continue  # stays NaN: degenerate or a missing neighbour
-            cx /= nn
-            cy /= nn
-            cz /= nn
-            # towards the camera centre: n . (0 - X) >= 0 (a NaN centre is left as is)
-            if -(cx * p[v, u, 0] + cy * p[v, u, 1] + cz * p[v, u, 2]) < 0.0:
-                cx = -cx
-                cy = -cy
-                cz = -cz
-            out[v, u, 0] = cx
-            out[v, u, 1] = cy
-            out[v, u, 2] = cz
+            _deinterleave(p, v + 1, ring[(v + 1) % 3])
+            up, row, down = ring[(v - 1) % 3], ring[v % 3], ring[(v + 1) % 3]
+            for u in range(1, W - 1):
+                ax = row[0, u + 1] - row[0, u - 1]
+                ay = row[1, u + 1] - row[1, u - 1]
+                az = row[2, u + 1] - row[2, u - 1]
+                bx = down[0, u] - up[0, u]
+                by = down[1, u] - up[1, u]
+                bz = down[2, u] - up[2, u]
+                cx = ay * bz - az * by
+                cy = az * bx - ax * bz
+                cz = ax * by - ay * bx
+                nn = np.sqrt(cx * cx + cy * cy + cz * cz)
+                ok = (nn > 0.0) & (nn < np.inf)  # NaN: a missing neighbour
+                # one division and three products (a vector division costs ~4 products;
+                # within 1 ulp of dividing each component)
+                inv = 1.0 / nn
+                cx *= inv
+                cy *= inv
+                cz *= inv
+                # towards the camera centre: n . (0 - X) >= 0 (a NaN centre is left as is)
+                g = -1.0 if cx * row[0, u] + cy * row[1, u] + cz * row[2, u] > 0.0 else 1.0
+                res[0, u] = cx * g if ok else nan
+                res[1, u] = cy * g if ok else nan
+                res[2, u] = cz * g if ok else nan
+            o = out[v]
+            for j in range(3):
+                o[0, j] = nan
+                o[W - 1, j] = nan
+            for u in range(1, W - 1):
+                o[u, 0] = res[0, u]
+                o[u, 1] = res[1, u]
+                o[u, 2] = res[2, u]
 
 
 @njit(parallel=True, cache=True)

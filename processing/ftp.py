@@ -31,12 +31,24 @@ from typing import Any, NamedTuple
 import numpy as np
 import scipy.fft
 
-__all__ = ["FTPPlan", "FTPResult", "ftp_phase", "ftp_plan", "wrapped_difference"]
+__all__ = ["DETAIL_BINS", "FTPPlan", "FTPResult", "ftp_phase", "ftp_plan", "wrapped_difference"]
 
 #: Columns whose correction differs from the plain lobe by less than this (relative)
 #: are treated as interior: float32 carries ~6e-8 relative, so 1e-6 changes nothing
 #: that float32 could show.
 _INTERIOR_TOL = 1e-4
+
+#: The default band's largest half-width, in cycles per frame side (rfft bins). The phase
+#: noise variance is sigma^2 sum|H|^2 / n * sum(tri^2) / 2 / |c|^2, i.e. proportional to the
+#: band's width along the rows times the triangle's across (both in cycles/px). A camera with
+#: more pixels over the same field of view samples the same object detail more finely: a band
+#: fixed in cycles per frame keeps that detail and divides the noise variance by the square
+#: of the pixel ratio (RMS halved at 1280 x 1024 against 640 x 480), where a band fixed
+#: relative to the carrier (0.5 f0) only spends the extra pixels on noise. 20 is what the
+#: 16 px protocol gets at 640 px (0.5 k0 = 0.5 * 640 / 16), so every side up to 640 px (and
+#: any coarser carrier) keeps 0.5 k0 as before; it resolves features of about 1/40 of the
+#: side (2 periods at 640 px). Pass ``cutoff`` for a wider band on a long side.
+DETAIL_BINS = 20.0
 
 
 def _workers() -> int:
@@ -78,16 +90,21 @@ class FTPPlan:
     cutoff : float, optional
         D0 in frequency bins of the low-pass around the carrier and of the DC
         high-pass; default half the carrier's distance from DC (as
-        :func:`~fringescan.processing.phase.phase_fft`).
+        :func:`~fringescan.processing.phase.phase_fft`), at most
+        :data:`DETAIL_BINS` (20) cycles per frame side: on a side longer than
+        640 px at 16 px fringes the default band is fixed in cycles per frame
+        (the same object detail), not relative to the carrier, which halves the
+        phase noise RMS at 1280 px.
     taper_periods : float, optional
         Length of the raised-cosine end taper, in fringe periods (0.5: the end
         correction then amplifies the noise by at most ~2 on the first columns).
     smooth_across : bool, optional
         Low-pass the lobe across the rows too (two box filters of ``across_px``,
-        an odd length near 0.55 periods, after demodulating any carrier along
-        that axis). A row transform alone passes noise at every vertical
-        frequency; the thesis's 2-D window (Eq. 3.9) limits both axes, and so
-        does OpenCV's FTP. Without it the phase noise is ~3x higher.
+        an odd length near ``0.1375 n / D0`` px, i.e. 0.55 periods at the widest
+        band, after demodulating any carrier along that axis). A row transform
+        alone passes noise at every vertical frequency; the thesis's 2-D window
+        (Eq. 3.9) limits both axes, and so does OpenCV's FTP. Without it the
+        phase noise is ~3x higher.
     dtype : {numpy.float32, numpy.float64}, optional
         Working precision; float32 (default) keeps the phase within ~1e-6 rad
         of float64, far below any camera's noise.
@@ -161,7 +178,9 @@ class FTPPlan:
             raise ValueError(f"carrier ({f_u:.4g}, {f_v:.4g}) cycles/px gives {k0:.2f} fringes "
                              f"across {n} px: at least 4 are needed to separate the lobe from "
                              "DC; use a shorter fringe period")
-        d0 = 0.5 * k0 if cutoff is None else float(cutoff)
+        # The widest band the carrier allows is 0.5 k0 (beyond it the lobe meets DC); on a
+        # long side it is capped at DETAIL_BINS cycles per frame side (see the constant).
+        d0 = min(0.5 * k0, DETAIL_BINS) if cutoff is None else float(cutoff)
         if not math.isfinite(d0) or d0 <= 0:
             raise ValueError(f"cutoff must be finite and > 0 bins, got {cutoff!r}")
         self.order, self.cutoff = int(order), d0
@@ -234,7 +253,12 @@ class FTPPlan:
         # Gaussian domes of 25-80 px (benchmarks/bench_stream.py): 0.7 periods and more
         # smooth the smaller domes visibly, shorter leaves most of the row band's noise. An
         # odd length keeps the filter centred (an even box shifts by half a pixel).
-        self.across_px = (2 * int(round(0.275 * period)) + 1) if smooth_across else 1
+        # The length follows the band (0.55 periods at d0 = 0.5 k0, i.e. 0.1375 n / d0), so
+        # the smoothing stays isotropic in cycles/px when the band is capped or set; at most
+        # the frame across (a very narrow explicit cutoff would otherwise reflect beyond it).
+        m_across = height if self.axis == 1 else width
+        self.across_px = (min(2 * int(round(0.1375 * n / d0)) + 1, 2 * ((m_across - 1) // 2) + 1)
+                          if smooth_across else 1)
         f_across = f_v if self.axis == 1 else f_u
         m = height if self.axis == 1 else width
         k = self.across_px

@@ -565,10 +565,16 @@ def discontinuity_mask(points: np.ndarray, *, max_jump_mm: float | None = None,
     dv = np.empty((max(height - 1, 0), width))
     neighbour_distances_kernel(p, dh, dv)
     if max_jump_mm is None:
-        all_d = np.concatenate([dh[np.isfinite(dh)], dv[np.isfinite(dv)]])
-        if all_d.size == 0:
+        # The median of the finite distances by one in-place partition of one copy: NaN and
+        # inf sort after every finite value, so order statistics below n_ok are finite.
+        all_d = np.concatenate([dh.ravel(), dv.ravel()])
+        n_ok = all_d.size - int(np.count_nonzero(~np.isfinite(all_d)))
+        if n_ok == 0:
             return np.all(np.isfinite(p), axis=-1)
-        max_jump_mm = 5.0 * float(np.median(all_d))
+        i = (n_ok - 1) // 2
+        all_d.partition([i, i + 1] if n_ok % 2 == 0 else i)
+        med = float(all_d[i]) if n_ok % 2 else 0.5 * (float(all_d[i]) + float(all_d[i + 1]))
+        max_jump_mm = 5.0 * med
     n = organized_normals(p)
     keep = np.empty((height, width), dtype=bool)
     clean_kernel(p, dh, dv, float(max_jump_mm), float(np.cos(np.deg2rad(max_angle_deg))),

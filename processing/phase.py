@@ -158,8 +158,6 @@ def phase_from_shifts(images: np.ndarray, shifts: np.ndarray) -> PhaseResult:
         )
     if not np.isfinite(alpha).all():
         raise ValueError("shifts contain NaN or inf values")
-    if np.issubdtype(stack.dtype, np.floating) and not np.isfinite(stack).all():
-        raise ValueError("images contain NaN or inf values")
     design = np.column_stack([np.ones_like(alpha), np.cos(alpha), np.sin(alpha)])
     normal = design.T @ design  # Eq. 3.18
     # cond > 1e10: the shifts cannot separate a, u and v (e.g. all equal).
@@ -170,7 +168,12 @@ def phase_from_shifts(images: np.ndarray, shifts: np.ndarray) -> PhaseResult:
         )
     solve = np.linalg.solve(normal, design.T)  # rows: a, u, v
     weights = np.stack([-solve[2], solve[1], solve[0]])
-    return _apply_weights(stack, np.ascontiguousarray(weights))
+    result = _apply_weights(stack, np.ascontiguousarray(weights))
+    # NaN/inf in any frame reaches every accumulator (0 * NaN is NaN): one map to check,
+    # not the whole stack (that pass alone was 0.66x the kernel's copy floor).
+    if np.issubdtype(stack.dtype, np.floating) and not np.isfinite(result.background).all():
+        raise ValueError("images contain NaN or inf values")
+    return result
 
 
 def phase_from_equal_steps(images: np.ndarray) -> PhaseResult:

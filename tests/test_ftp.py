@@ -130,3 +130,63 @@ def test_nan_image_refused():
     img[3, 4] = np.nan
     with pytest.raises(ValueError, match="NaN or infinite"):
         ftp_phase(img, (1 / 16, 0.0))
+
+
+def _noise_rms(plan, b, sigma, rng, shape):
+    """Measured and predicted (see test_noise_matches_the_filter_prediction) phase noise RMS."""
+    h, w = shape
+    u = np.arange(w, dtype=np.float64)[None, :]
+    omega = np.broadcast_to(2 * np.pi * u / 16, (h, w))
+    img = 2000.0 + b * np.cos(omega) + rng.normal(0, sigma, (h, w))
+    box = np.ones(plan.across_px) / plan.across_px
+    tri = np.convolve(box, box)
+    band = np.abs(plan._band) ** 2
+    predicted = np.sqrt(sigma**2 * band.sum() / w * np.sum(tri**2) / 2) / (b / 2)
+    k, t = plan.across_px, plan.taper_px + 2
+    err = wrap(plan.phase(img).wrapped_phase - omega)[k:-k, t:-t]
+    return float(np.sqrt(np.mean(err**2))), float(predicted)
+
+
+def test_band_on_a_long_side_is_fixed_per_frame_and_halves_the_noise():
+    # At 1280 px and 16 px fringes the default band is DETAIL_BINS = 20 cycles per frame
+    # side (not 0.5 k0 = 40) and the triangle across follows it (0.1375 n / D0 -> 19 px
+    # instead of 9): both filters halve their width in cycles/px, so the noise variance is
+    # divided by ~4 (RMS ~0.49x from sum|H|^2 and sum(tri^2)). Each measured RMS must agree
+    # with the filter prediction within 10 % (as test_noise_matches_the_filter_prediction),
+    # which makes the ratio a consequence of the filters, not of the seed.
+    shape = (96, 1280)
+    wide = FTPPlan(shape, (1 / 16, 0.0), cutoff=40.0)
+    capped = FTPPlan(shape, (1 / 16, 0.0))
+    assert (wide.across_px, capped.cutoff, capped.across_px) == (9, 20.0, 19)
+    m_wide, p_wide = _noise_rms(wide, 800.0, 40.0, np.random.default_rng(5), shape)
+    m_cap, p_cap = _noise_rms(capped, 800.0, 40.0, np.random.default_rng(5), shape)
+    assert m_wide == pytest.approx(p_wide, rel=0.10)
+    assert m_cap == pytest.approx(p_cap, rel=0.10)
+    assert 0.45 < p_cap / p_wide < 0.55
+
+
+def test_sides_up_to_640_px_keep_the_widest_band():
+    # The cap binds only beyond 0.5 k0 = 20 bins: 16 px fringes up to 640 px, or a coarser
+    # carrier on a longer side (32 px fringes at 1280 px) keep the band and the 9 px triangle.
+    for shape, period in (((32, 320), 16.0), ((32, 640), 16.0), ((32, 1280), 32.0)):
+        plan = FTPPlan(shape, (1 / period, 0.0))
+        assert plan.cutoff == pytest.approx(0.5 * shape[1] / period)
+        assert plan.across_px == 2 * round(0.275 * period) + 1
+
+
+def test_a_finer_sampled_scene_keeps_its_detail():
+    # The same scene at twice the pixels (a dome of twice the px, the same 16 px fringes):
+    # the capped band at 1280 px holds the dome's spectrum exactly as the 0.5 k0 band does
+    # at 640 px (the same bins around the carrier), so its truncation error must not grow.
+    # A noise-free frame: what is measured is the deterministic loss of detail. 10 % margin
+    # for the different DC high-pass distance (40 vs 20 bins from the lobe's edge).
+    def dome_error(w, h, sigma_px):
+        u = np.arange(w, dtype=np.float64)[None, :]
+        v = np.arange(h, dtype=np.float64)[:, None]
+        omega = 2 * np.pi * u / 16 + 3.0 * np.exp(
+            -((u - w / 2) ** 2 + (v - h / 2) ** 2) / (2 * sigma_px**2))
+        err = wrap(ftp_phase(1000.0 + 600.0 * np.cos(omega), (1 / 16, 0.0)).wrapped_phase
+                   - omega)
+        return float(np.sqrt(np.mean(err[h // 4: -h // 4, w // 4: -w // 4] ** 2)))
+
+    assert dome_error(1280, 192, 60.0) <= 1.1 * dome_error(640, 96, 30.0)

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from numba import njit, prange
 
-from fringescan.processing._kernels import atan2_poly
+from fringescan.processing._kernels import SINCOS_POLY_MAX, atan2_poly, sincos_poly
 from fringescan.processing.camera import PinholeModel, look_at
 from fringescan.processing.geometry import (
     _triangulate_flat,
@@ -147,6 +147,51 @@ def test_fit_residual_equals_the_direct_sum(shifts):
         np.testing.assert_allclose(s, np.sqrt(direct / (n - 3)), rtol=1e-9)
 
 
+@njit(parallel=True)
+def _sincos_array(x, s, c):  # pragma: no cover - compiled
+    for i in prange(x.size):
+        s[i], c[i] = sincos_poly(x[i])
+
+
+def test_polynomial_sincos_matches_numpy():
+    # sin and cos in [-1, 1] carry 1.1e-16 of rounding; the Cody-Waite reduction leaves
+    # ~k * 1e-27 (k < 2^17 quadrants at 1e5 rad) and the omitted Taylor terms 5e-17:
+    # 4 ulp of 1 covers the Horner steps, up to the largest argument the kernels give it.
+    rng = np.random.default_rng(7)
+    x = np.concatenate([rng.uniform(-np.pi, np.pi, 200_000),
+                        rng.uniform(-SINCOS_POLY_MAX, SINCOS_POLY_MAX, 200_000),
+                        np.pi / 4 * np.arange(-8, 9), [0.0, np.nan]])
+    s, c = np.empty_like(x), np.empty_like(x)
+    _sincos_array(x, s, c)
+    ok = np.isfinite(x)
+    tol = 4 * np.spacing(1.0)
+    assert np.max(np.abs(s[ok] - np.sin(x[ok]))) <= tol
+    assert np.max(np.abs(c[ok] - np.cos(x[ok]))) <= tol
+    assert np.isnan(s[-1]) and np.isnan(c[-1])
+
+
+@pytest.mark.parametrize("turns", [0, 1000, 10**5])
+def test_fit_residual_of_an_unwrapped_phase_equals_the_direct_sum(turns):
+    # The residual kernel takes any phase: a phase 2 pi * 1000 away takes the polynomial
+    # path, one of 2 pi * 1e5 (beyond SINCOS_POLY_MAX) libm's; both must equal numpy's
+    # sum. Relative 1e-9 as above, plus the reference's own rounding: numpy forms
+    # phi + alpha_k first, which rounds it by up to ulp(|phi|) / 2; that moves the model
+    # by b * ulp / 2 and each squared residual by twice |e| times that (n frames).
+    rng = np.random.default_rng(12)
+    shifts = np.array([0.0, 1.1, 2.0, 3.5])
+    omega = rng.uniform(-np.pi, np.pi, (17, 23)) + 2 * np.pi * turns
+    stack = 8000 + 3000 * np.cos(omega[None] + shifts[:, None, None])
+    stack += rng.normal(0, 5.0, stack.shape)
+    res = phase_from_shifts(stack, shifts)
+    res = PhaseResult(res.wrapped_phase + 2 * np.pi * turns, res.modulation, res.background)
+    model = res.background + res.modulation * np.cos(res.wrapped_phase + shifts[:, None, None])
+    direct = ((stack - model) ** 2).sum(axis=0)
+    e_max = float(np.abs(stack - model).max())
+    atol = shifts.size * 2 * e_max * 3000 * 0.5 * np.spacing(np.abs(res.wrapped_phase).max() + 7)
+    np.testing.assert_allclose(phase_fit_residual(stack, res, shifts), direct, rtol=1e-9,
+                               atol=atol)
+
+
 def test_fit_residual_refuses_mismatched_shapes():
     stack = np.ones((4, 6, 7))
     bad = PhaseResult(np.zeros((6, 6)), np.zeros((6, 7)), np.zeros((6, 7)))
@@ -206,13 +251,18 @@ def _rough_cloud(seed=0, h=61, w=83):
     return p
 
 
-def test_normals_kernel_equals_the_numpy_normals():
-    p = _rough_cloud()
+@pytest.mark.parametrize("h, w", [(61, 83), (150, 40), (3, 3), (65, 7)])
+def test_normals_kernel_equals_the_numpy_normals(h, w):
+    # 61 rows: one row per block of the kernel; 150 and 65: blocks of several rows, whose
+    # ring of de-interleaved rows must hand each row on to the next; 3 x 3: one interior
+    # pixel. The seed's holes and NaN points reach the blocks' first and last rows.
+    p = _rough_cloud(h=h, w=w)
     n = organized_normals(p)
     ref = _reference_normals(p)
     assert np.array_equal(np.isnan(n), np.isnan(ref))
     ok = np.isfinite(ref)
-    # same cross product, the normalisation as a division by the norm: float64 rounding
+    # same cross product; the kernel multiplies by 1 / norm (one rounding more than the
+    # reference's division, 1 ulp of a unit component): float64 rounding, 1e-14 is ample
     np.testing.assert_allclose(n[ok], ref[ok], atol=1e-14)
 
 
