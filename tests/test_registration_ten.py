@@ -210,7 +210,11 @@ def test_ten_scans_mesh_against_bun_zipper_by_area_both_ways(ten, natural):
     ways, above the base: the scans never saw the bunny's underside (bun_zipper is open
     there and Poisson closes it), so triangles within 5 mm of the lowest reference point are
     left out of both. 0.5 mm is the issue's target: the scans' own noise is 0.1-0.2 mm RMS
-    and Poisson at depth 9 over the ~150 mm bunny has 0.3 mm cells.
+    and Poisson at depth 9 over the ~150 mm bunny has 0.3 mm cells. No density trimming:
+    the belly between the feet, 5-6 mm above the lowest point, is seen only obliquely by the
+    off-circle views, and `mesh`'s default 2 % trim cuts that sparse but measured surface
+    away (ref -> mesh RMS 3.3 mm with it, 0.12 mm without; measured 2026-12-16); the
+    filled flags, not the trim, say what was invented.
     """
     import open3d as o3d
 
@@ -220,7 +224,7 @@ def test_ten_scans_mesh_against_bun_zipper_by_area_both_ways(ten, natural):
     res = natural
     merged = [d["merged"] for d in res.diagnostics]
     pts, nrm, _ = fuse_views(views, res.poses, merged)
-    mesh, _ = poisson_mesh(pts, nrm, depth=9, density_quantile=0.02, voxel_mm=0.5)
+    mesh, _ = poisson_mesh(pts, nrm, depth=9, density_quantile=0.0, voxel_mm=0.5)
     k0 = NAMES.index("bun000")
     to_world = conf["bun000"] @ np.linalg.inv(res.poses[k0])
     ref = o3d.io.read_triangle_mesh(str(root / "reconstruction" / "bun_zipper.ply"))
