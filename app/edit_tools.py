@@ -103,7 +103,7 @@ class EditTools(QWidget):
                                self.plane_button, self.undo_button, self.marker_button,
                                self.distance_button, self.clear_button, self.deviation_button,
                                self.reference_button)):
-            grid.addWidget(b, i // 5, i % 5)
+            grid.addWidget(b, i // 2, i % 2)  # two columns: the dock stays narrow
         lay = QVBoxLayout(self)
         lay.setContentsMargins(2, 2, 2, 2)
         lay.addLayout(grid)

@@ -325,7 +325,9 @@ def test_turntable_session_to_textured_mesh_export_and_reopen(window, qtbot, tmp
             w2.open_project(proj)
         qtbot.waitUntil(lambda: not w2.viewport.is_loading, timeout=60000)
         assert w2.project().to_dict() == before
-        assert w2.viewport.actor_names() == sorted([*names, "model"])
+        # the mesh, the views and (where some surface is filled, not measured) its overlay
+        shown = w2.viewport.actor_names()
+        assert [n for n in shown if n != "model_filled"] == sorted([*names, "model"])
         assert w2.session_panel.ring.states == dict.fromkeys(range(N_VIEWS), "processed")
         assert w2.recent.paths()[0] == str(proj.resolve())
     finally:
