@@ -178,7 +178,8 @@ def test_torn_mesh_metadata_is_refused_and_exports_commit_with_their_sidecar(tmp
                  "--protocol", "demo", "--quiet"]) == 0
     assert main(["process", str(s), "--quiet"]) == 0
     assert main(["stitch", str(s), "--quiet"]) == 0
-    assert main(["mesh", str(s), "--depth", "6"]) == 0
+    # two views 30 degrees apart cover under half of the object: a deliberately partial model
+    assert main(["mesh", str(s), "--depth", "6", "--max-filled-share", "1"]) == 0
     info = json.loads((s / "model" / "mesh.json").read_text())
     import hashlib
 
@@ -236,7 +237,7 @@ def test_ctrl_c_prints_one_line_and_exits_130(tmp_path, command, meshed_session)
     s = tmp_path / "s"
     shutil.copytree(meshed_session, s)
     args = {"process": ["process", str(s), "--quiet"], "stitch": ["stitch", str(s), "--quiet"],
-            "mesh": ["mesh", str(s), "--depth", "8"],
+            "mesh": ["mesh", str(s), "--depth", "8", "--max-filled-share", "1"],
             "export": ["export", str(s), "--format", "step", "--step-triangles", "20000"]}
     before = {p: p.read_bytes() for p in s.rglob("*") if p.is_file()}
     p = subprocess.Popen([sys.executable, "-m", "fringescan"] + args[command],
@@ -266,7 +267,8 @@ def meshed_session(tmp_path_factory):
                  "--protocol", "demo", "--quiet"]) == 0
     assert main(["process", str(s), "--quiet", "--keep-invalid"]) == 0
     assert main(["stitch", str(s), "--quiet"]) == 0
-    assert main(["mesh", str(s), "--depth", "6"]) == 0
+    # two views 30 degrees apart cover under half of the object: a deliberately partial model
+    assert main(["mesh", str(s), "--depth", "6", "--max-filled-share", "1"]) == 0
     return s
 
 
