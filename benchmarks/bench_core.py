@@ -239,10 +239,9 @@ def kernels_at_the_floor(rng: np.random.Generator, u_p: np.ndarray, repeat: int)
         lambda: phase_from_shifts(ls, shifts), repeat), copy_floor(7 * f8, repeat),
         "read 4 maps, write 3", "", None,
         f"{wrap_err(phase_from_shifts(ls, shifts).wrapped_phase, 2 * np.pi * u_p / 32):.1e} rad"))
-    check = timeit(lambda: np.isfinite(ls).all(), repeat)
     why["4-step least squares, unequal shifts"] = (
-        f"{check.best:.1f} ms of it is phase_from_shifts's np.isfinite pass over the whole "
-        "stack (phase.py); the equal-step path checks the background map only")
+        "float64 frames (the test stack) are read at 8 bytes a pixel and the weights applied "
+        "per frame; uint16 camera frames read a quarter of it")
     s32 = (ls[1] - ls[0]).astype(np.float32)
     c32 = (ls[2] - ls[0]).astype(np.float32)
     cv_err = float(np.abs(np.angle(np.exp(1j * (cv2.phase(c32, s32).astype(np.float64)
@@ -283,11 +282,11 @@ def kernels_at_the_floor(rng: np.random.Generator, u_p: np.ndarray, repeat: int)
 
     dh, dv = np.empty((H, W - 1)), np.empty((H - 1, W))
     neighbour_distances_kernel(pts, dh, dv)
-    med = timeit(lambda: np.median(np.concatenate([dh[np.isfinite(dh)], dv[np.isfinite(dv)]])),
-                 repeat)
+    all_d = np.concatenate([dh.ravel(), dv.ravel()])
+    med = timeit(lambda: all_d.copy().partition(all_d.size // 2), repeat)
     why["cleaning (jump filter + grazing, with normals)"] = (
-        f"{med.best:.1f} ms of it is the default jump's np.median of 2.6M neighbour "
-        "distances (geometry.py: masks, copies and a one-thread selection), plus the normals")
+        f"{med.best:.1f} ms of it is the default jump's median of 2.6M neighbour distances (one "
+        "single-thread partition in geometry.py), plus the normals")
     rows.append(("cleaning (jump filter + grazing, with normals)", timeit(
         lambda: discontinuity_mask(pts), repeat),
         copy_floor(3 * f8 * 3 + 2 * f8 + 3 * f8 + px, repeat),
