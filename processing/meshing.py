@@ -204,10 +204,10 @@ def fill_holes_fan(vertices: np.ndarray, triangles: np.ndarray
     A boundary edge is a directed edge ``a -> b`` whose reverse belongs to no
     triangle; following ``a -> b -> ...`` visits each loop. Suited to the
     small, nearly planar holes left by density trimming and at the octree
-    boundary; large non-planar holes get a coarse patch. Where two holes touch
-    at a vertex, the spoke to it carries four triangles (a non-manifold edge):
-    :func:`fill_holes` (minimum-area, no new vertex) is what
-    :func:`poisson_mesh` uses; this one is kept for comparison.
+    boundary; large non-planar holes get a coarse patch of flat fans (few
+    vertices, much area): :func:`fill_holes` (minimum-area, no new vertex) is
+    what :func:`poisson_mesh` uses; this one is kept for comparison. Both walk
+    the boundary with :func:`_boundary_loops`.
 
     Examples
     --------
@@ -219,33 +219,12 @@ def fill_holes_fan(vertices: np.ndarray, triangles: np.ndarray
     """
     v = np.asarray(vertices, dtype=np.float64)
     f = np.asarray(triangles, dtype=np.int64)
-    directed = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
-    present = set(map(tuple, directed.tolist()))
-    boundary = [(a, b) for a, b in directed.tolist() if (b, a) not in present]
-    if not boundary:
+    loops = _boundary_loops(f)  # the same boundary walk as fill_holes
+    if not loops:
         return v, f
-    nxt: dict[int, list[int]] = {}
-    for a, b in boundary:
-        nxt.setdefault(a, []).append(b)
     new_v, new_f = [v], [f]
     k = len(v)
-    while nxt:
-        start = next(iter(nxt))
-        loop = [start]
-        cur = start
-        while True:
-            outs = nxt.get(cur)
-            if not outs:
-                break
-            b = outs.pop()
-            if not outs:
-                del nxt[cur]
-            if b == start:
-                break
-            loop.append(b)
-            cur = b
-        if len(loop) < 3:
-            continue
+    for loop in loops:
         idx = np.asarray(loop)
         new_v.append(v[idx].mean(axis=0, keepdims=True))
         a_, b_ = idx, np.roll(idx, -1)
