@@ -3,9 +3,11 @@
 ``stereo scan OUT`` renders a two-camera session of the virtual rig (a second
 camera beside the first, the projector between them) with its true calibration;
 ``stereo process SESSION`` measures each view by phase matching between the two
-cameras (:func:`fringescan.processing.stereo.process_two_camera_view`), writes
-``view_XXX/results/points.ply`` and prints each view's quality and, where the
-projector is calibrated too, how the camera-projector depth of each camera agrees.
+cameras (:func:`fringescan.processing.stereo.process_stereo_view`), each camera's
+phase unwrapped as the protocol asks (temporal, Gray code, or heterodyne beats for
+``heterodyne-3f``), writes ``view_XXX/results/points.ply`` and prints each view's
+quality (with each camera's ambiguous share) and, where the projector is calibrated
+too, how the camera-projector depth of each camera agrees.
 User errors and empty or mostly invalid results: one line on stderr, exit status 2.
 """
 
@@ -48,8 +50,8 @@ def cmd_scan(args: argparse.Namespace) -> int:
         return _fail(f"unknown protocol '{args.protocol}': use one of {sorted(PROTOCOLS)}")
     if PROTOCOLS[args.protocol].to_dict().get("method") != "phase-shift":
         return _fail(f"protocol '{args.protocol}' is not a phase-shift sequence; the two-camera "
-                     "path unwraps each camera temporally or by Gray code: use e.g. fast-4step, "
-                     "thesis-cylinder or graycode-4step")
+                     "path unwraps each camera temporally, by Gray code or by heterodyne beats: "
+                     "use e.g. fast-4step, thesis-cylinder, graycode-4step or heterodyne-3f")
     if args.object not in available_meshes():
         return _fail(f"unknown object '{args.object}': use one of {available_meshes()}")
     if args.views < 1:
@@ -87,8 +89,8 @@ def cmd_process(args: argparse.Namespace) -> int:
 
 
 def _process(args: argparse.Namespace) -> int:
-    from fringescan.processing.session import Session, SessionError
-    from fringescan.processing.stereo import is_two_camera_manifest, process_two_camera_view
+    from fringescan.processing.session import Session
+    from fringescan.processing.stereo import is_two_camera_manifest, process_stereo_view
 
     session = Session.open(args.session)
     if not is_two_camera_manifest(session.manifest):
@@ -104,24 +106,17 @@ def _process(args: argparse.Namespace) -> int:
         if unknown:
             return _fail(f"views {unknown} are not in this session "
                          f"(views: {session.view_indices})")
+    if args.eps is not None and not 0.0 <= args.eps < 3.1416:
+        return _fail(f"--eps is 3 sigma of one wrapped phase map in rad (0 to pi), got {args.eps}")
     bad = []
     for v in views:
-        try:
-            out = process_two_camera_view(args.session, v, agreement=not args.no_agreement)
-        except SessionError as exc:
-            if "result is empty" in str(exc) or "lit area" in str(exc):
-                bad.append(str(exc))
-                continue
-            raise
+        out = process_stereo_view(args.session, v, agreement=not args.no_agreement,
+                                  eps=args.eps)
+        if out["problem"]:
+            bad.append(f"view {v}: {out['problem']}")
+            continue
         if not args.quiet:
-            q = out["quality"]
-            line = (f"view {v}: {q['n_points']} points, {100 * q['valid_fraction']:.1f} % of "
-                    f"the lit area, median uncertainty {q['median_uncertainty_mm']} mm")
-            if out["agreement"]:
-                line += "; camera-projector minus two-camera depth (median, p95): " + ", ".join(
-                    f"{k} {a['median_mm']:+.4f} / {a['p95_mm']:.4f} mm"
-                    for k, a in out["agreement"].items() if a["n"])
-            print(line)
+            print(out["quality_text"])
     if bad:
         return _fail(f"{len(bad)} of {len(views)} views have an empty or mostly invalid result: "
                      + "; ".join(bad))
@@ -148,7 +143,8 @@ def add_commands(sub: Any) -> None:
     sc.add_argument("output", help="new session folder")
     sc.add_argument("--object", default="sphere", help="built-in mesh (default sphere)")
     sc.add_argument("--protocol", default="thesis-cylinder",
-                    help="temporal phase-shift protocol (default thesis-cylinder)")
+                    help="phase-shift protocol: temporal, Gray code or heterodyne, e.g. "
+                         "heterodyne-3f (default thesis-cylinder)")
     sc.add_argument("--second-camera", default="1200,0,0",
                     help="second camera's centre X,Y,Z in mm in camera 1's frame (default "
                          "1200,0,0: the projector at 600,0,0 sits between the cameras)")
@@ -164,5 +160,9 @@ def add_commands(sub: Any) -> None:
     pr.add_argument("--views", default=None, help="comma-separated view indices (default: all)")
     pr.add_argument("--no-agreement", action="store_true",
                     help="skip the camera-projector comparison")
+    pr.add_argument("--eps", type=float, default=None,
+                    help="heterodyne protocols: 3 sigma of one wrapped phase map (rad), checked "
+                         "against the beat chain's noise amplification and setting its "
+                         "ambiguity margins (default: margin pi/4, no check)")
     pr.add_argument("--quiet", action="store_true")
     pr.set_defaults(func=cmd_process)

@@ -16,7 +16,8 @@ from fringescan.processing.progress import Progress, check_cancelled
 
 register_port_type("two_camera_frames",
                    "dict: view1, view2 (ViewData of camera 1 and 2), calibration "
-                   "(TwoCameraCalibration), extent_px, axis, content_hash")
+                   "(TwoCameraCalibration), extent_px, axis, scheme (temporal, gray-code or "
+                   "heterodyne), complementary_gray, content_hash")
 
 __all__ = ["NODES", "TwoCameraViewNode", "StereoMeasureNode"]
 
@@ -38,14 +39,23 @@ class TwoCameraViewNode(Node):
 
     def run(self, inputs: dict, params: dict, progress: Progress) -> dict:
         from fringescan.processing.session import Session
-        from fringescan.processing.stereo import load_two_camera_view, two_camera_calibration
+        from fringescan.processing.stereo import (
+            load_two_camera_view,
+            two_camera_calibration,
+            unwrapping_scheme,
+        )
 
         if not params["path"]:
             raise ValueError("source.two_camera_view: set 'path' to a two-camera session folder")
         session = Session.open(params["path"])
         cal = two_camera_calibration(session)
         v1, v2 = load_two_camera_view(session, int(params["view"]))
-        axis = str((session.manifest.get("protocol") or {}).get("axis", "x"))
+        proto = session.manifest.get("protocol") or {}
+        axis = str(proto.get("axis", "x"))
+        # how each camera unwraps is the protocol's (heterodyne beats, Gray code with or
+        # without its complementary bit, temporal): part of the content the result depends on
+        scheme = unwrapping_scheme(proto)
+        complementary = bool(proto.get("complementary_gray"))
         prj = session.manifest.get("projector") or {}
         extent = prj.get("width" if axis == "x" else "height") or (
             cal.projector.size[0 if axis == "x" else 1] if cal.projector is not None else None)
@@ -55,8 +65,10 @@ class TwoCameraViewNode(Node):
         h = hashlib.sha256((v1.content_hash + v2.content_hash).encode())
         h.update((session.root / session.manifest.get("calibration", "calibration.yml"))
                  .read_bytes())
+        h.update(f"{scheme}/{complementary}".encode())
         return {"frames": {"view1": v1, "view2": v2, "calibration": cal,
-                           "extent_px": float(extent), "axis": axis,
+                           "extent_px": float(extent), "axis": axis, "scheme": scheme,
+                           "complementary_gray": complementary,
                            "content_hash": h.hexdigest()}}
 
 
@@ -64,9 +76,10 @@ class StereoMeasureNode(Node):
     """Absolute phase per camera, rectification, phase matching, triangulation, cleaning."""
 
     type_name = "stereo.measure"
-    version = 1
+    version = 2  # 2: unwraps as the protocol asks (heterodyne; Gray code's complementary bit)
     category = "geometry"
-    description = ("measure_two_camera: temporal phase of each camera, rows of equal phase "
+    description = ("measure_two_camera: absolute phase of each camera (temporal, Gray code "
+                   "or heterodyne beats, as the session's protocol asks), rows of equal phase "
                    "matched to sub-pixel with a left-right check, points from the two cameras; "
                    "optionally each camera with the projector, and their agreement.")
     inputs = (Port("frames", "two_camera_frames", "a view of a two-camera session"),)
@@ -83,6 +96,10 @@ class StereoMeasureNode(Node):
               description="largest 4-neighbour distance; default 5 x the median spacing"),
         Param("max_angle_deg", "float", 80.0, range=(1.0, 90.0), unit="deg",
               description="largest angle between normal and viewing ray"),
+        Param("eps", "float", None, range=(0.0, 3.14159), unit="rad", optional=True,
+              description="heterodyne: 3 sigma phase error of one wrapped map, checked against "
+                          "the beat chain's noise amplification and setting its ambiguity "
+                          "margins; default: margin pi/4, no check"),
         Param("agreement", "bool", True,
               description="also triangulate each camera with the projector (if calibrated) "
                           "and report the depth differences"),
@@ -96,7 +113,9 @@ class StereoMeasureNode(Node):
                                extent_px=f["extent_px"], axis=f["axis"],
                                min_modulation=params["min_modulation"],
                                max_jump_mm=params["max_jump_mm"],
-                               max_angle_deg=params["max_angle_deg"])
+                               max_angle_deg=params["max_angle_deg"],
+                               complementary_gray=bool(f.get("complementary_gray")),
+                               scheme=f.get("scheme"), eps=params["eps"], progress=progress)
         check_cancelled(progress)
         quality = dict(r.quality)
         if params["agreement"] and f["calibration"].projector is not None and quality["n_points"]:

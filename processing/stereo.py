@@ -3,7 +3,10 @@
 A binocular fringe rig (as SLMaster's binocular mode or two-camera heads such as
 ZEISS ATOS) projects the same fringe sequence as a camera-projector rig, but
 triangulates between the two cameras: every camera computes the absolute phase
-of each pixel (temporal unwrapping, :func:`~fringescan.processing.unwrap.unwrap_temporal`),
+of each pixel (:func:`absolute_phase`: temporal unwrapping,
+:func:`~fringescan.processing.unwrap.unwrap_temporal`; Gray code; or the heterodyne
+beat chain of close periods, :func:`~fringescan.processing.heterodyne.unwrap_heterodyne`,
+as the protocol asks, :func:`unwrapping_scheme`),
 the image pair is rectified (:func:`rectify`, ``cv2.stereoRectify``) so that
 corresponding points share a row, a pixel of camera 1 is matched to the
 sub-pixel position of equal phase in the same row of camera 2
@@ -20,6 +23,10 @@ bit_depth}`` per camera; ``camera`` stays camera 1's, so every one-camera reader
 still validates it), and ``camera: 0 | 1`` on every frame entry saying which
 camera took it (:func:`create_two_camera_session`, :func:`load_two_camera_view`).
 The calibration is a :class:`~fringescan.processing.calibration_io.TwoCameraCalibration`.
+
+:func:`process_stereo_view` is one view's whole step (the command line's and the
+window's worker's): measure, write ``results/points.ply`` (the camera-projector
+path's fields) and the quality, with each camera's ambiguous share, into the manifest.
 
 Frames: camera 1 is the world frame; the organised results are on the rectified
 camera-1 grid (:attr:`Rectification.size`), their points in camera 1's frame.
@@ -42,6 +49,7 @@ from fringescan.processing.calibration_io import (
     write_two_camera_calibration,
 )
 from fringescan.processing.camera import PinholeModel
+from fringescan.processing.progress import Progress
 from fringescan.processing.session import (
     CALIBRATION,
     FORMAT_NAME,
@@ -67,6 +75,8 @@ __all__ = [
     "two_camera_calibration",
     "CameraPhase",
     "absolute_phase",
+    "unwrapping_scheme",
+    "SCHEMES",
     "Rectification",
     "rectify",
     "rectify_image",
@@ -77,6 +87,8 @@ __all__ = [
     "measure_two_camera",
     "procam_agreement",
     "process_two_camera_view",
+    "process_stereo_view",
+    "quality_line",
     "MIN_VALID_FRACTION",
     "DEFAULT_MIN_MODULATION",
     "LR_TOLERANCE_PX",
@@ -297,6 +309,11 @@ class CameraPhase(NamedTuple):
         Steps of the finest period.
     ambiguous_share : float
         Share of the lit pixels whose fringe order was ambiguous.
+    scheme : str
+        How the phase was unwrapped: ``"temporal"``, ``"gray-code"`` or ``"heterodyne"``.
+    beat_chain_px : tuple of float
+        Heterodyne: the periods of the beat chain, coarse to fine
+        (:attr:`~fringescan.processing.heterodyne.HeterodynePlan.chain`); else empty.
     """
 
     phase: np.ndarray
@@ -308,17 +325,50 @@ class CameraPhase(NamedTuple):
     period_px: float
     n_steps: int
     ambiguous_share: float
+    scheme: str = "temporal"
+    beat_chain_px: tuple = ()
+
+
+#: The unwrapping schemes of :func:`absolute_phase`.
+SCHEMES = ("temporal", "gray-code", "heterodyne")
+
+
+def unwrapping_scheme(protocol: dict | None) -> str:
+    """The unwrapping a session's protocol (its manifest entry) asks for.
+
+    ``"heterodyne"`` for the close periods of a heterodyne protocol (named
+    ``heterodyne...``, as ``fringescan process`` chooses its graph), ``"gray-code"``
+    with Gray-code bits, else ``"temporal"``.
+
+    Examples
+    --------
+    >>> from fringescan.processing.patterns import PROTOCOLS
+    >>> [unwrapping_scheme(PROTOCOLS[n].to_dict())
+    ...  for n in ("fast-4step", "graycode-4step", "heterodyne-3f")]
+    ['temporal', 'gray-code', 'heterodyne']
+    """
+    protocol = protocol or {}
+    if str(protocol.get("name", "")).startswith("heterodyne"):
+        return "heterodyne"
+    if protocol.get("gray_bits"):
+        return "gray-code"
+    return "temporal"
 
 
 def absolute_phase(view: ViewData, *, extent_px: float, axis: str = "x",
                    min_modulation: float = DEFAULT_MIN_MODULATION,
-                   complementary_gray: bool = False) -> CameraPhase:
-    """Absolute phase of one camera's frames by temporal unwrapping (Eq. 3.18, 3.24).
+                   complementary_gray: bool = False, scheme: str | None = None,
+                   eps: float | None = None) -> CameraPhase:
+    """Absolute phase of one camera's frames: temporal, Gray code or heterodyne (Eq. 3.18, 3.24).
 
     With Gray-code frames the code counts the periods of the coarsest fringes
     (:func:`~fringescan.processing.unwrap.unwrap_gray_code`), and any finer
     periods follow temporally, as the camera-projector graph's
-    ``unwrap.gray_code`` node does.
+    ``unwrap.gray_code`` node does. With ``scheme="heterodyne"`` the close
+    periods are unwrapped through their beats
+    (:func:`~fringescan.processing.heterodyne.unwrap_heterodyne`: its plan, its
+    refusal of periods whose beats cannot span the extent, its beat-aware
+    ambiguity flags), as the camera-projector graph's ``unwrap.heterodyne`` node does.
 
     Parameters
     ----------
@@ -332,6 +382,13 @@ def absolute_phase(view: ViewData, *, extent_px: float, axis: str = "x",
         Fraction of the full scale below which a pixel is invalid.
     complementary_gray : bool
         The last Gray frame is the complementary (half-period) bit.
+    scheme : {"temporal", "gray-code", "heterodyne"}, optional
+        Default: ``"gray-code"`` when the view has Gray frames, else ``"temporal"``.
+    eps : float, optional
+        Heterodyne: ``3 sigma`` of one wrapped map (rad), checked against the
+        chain's noise amplification and setting the ambiguity margins
+        (:func:`~fringescan.processing.heterodyne.unwrap_heterodyne`); None: margin
+        ``pi / 4``, no check (the ``unwrap.heterodyne`` node's default).
 
     Returns
     -------
@@ -340,8 +397,10 @@ def absolute_phase(view: ViewData, *, extent_px: float, axis: str = "x",
     Raises
     ------
     ValueError
-        No fringes along ``axis``, or as :func:`unwrap_temporal` (naming the
-        periods that cannot unwrap the extent).
+        No fringes along ``axis``, an unknown scheme, Gray frames with
+        ``"heterodyne"`` or none with ``"gray-code"``, or as
+        :func:`unwrap_temporal` / :func:`~fringescan.processing.heterodyne.heterodyne_plan`
+        (naming the periods that cannot unwrap the extent, and why).
     """
     from scipy.ndimage import uniform_filter
 
@@ -357,6 +416,15 @@ def absolute_phase(view: ViewData, *, extent_px: float, axis: str = "x",
     if not keys:
         raise ValueError(f"view {view.index} has no fringe frames along axis {axis!r} "
                          f"(has {sorted(view.stacks)})")
+    if scheme is None:
+        scheme = "temporal" if view.gray is None else "gray-code"
+    if scheme not in SCHEMES:
+        raise ValueError(f"unknown unwrapping scheme {scheme!r}: use one of {SCHEMES}")
+    if scheme == "gray-code" and view.gray is None:
+        raise ValueError(f"view {view.index} has no Gray-code frames to unwrap by Gray code")
+    if scheme == "heterodyne" and view.gray is not None:
+        raise ValueError(f"view {view.index} has Gray-code frames: unwrap it by Gray code, "
+                         "not by heterodyne beats")
     full = float(2 ** int(view.bit_depth) - 1)
     results = [phase_from_shifts(view.stacks[k], view.shifts[k]) for k in keys]
     fine = results[-1]
@@ -386,7 +454,17 @@ def absolute_phase(view: ViewData, *, extent_px: float, axis: str = "x",
         # the absolute coarsest map heads the hierarchy as a virtual period m P0 >= extent
         m = max(2.0, float(np.ceil(extent_px / periods[0])))
         wrapped, periods = [coarse / m, *wrapped], [m * periods[0], *periods]
-    if len(periods) > 1 or view.gray is None:
+    chain: tuple = ()
+    if scheme == "heterodyne":
+        from fringescan.processing.heterodyne import unwrap_heterodyne
+
+        try:
+            r = unwrap_heterodyne(wrapped, periods, extent_px=extent_px, eps=eps, mask=ok)
+        except ValueError as exc:
+            raise ValueError(f"view {view.index}: {exc}") from None
+        unwrapped, ambiguous = r.unwrapped_phase, r.ambiguous
+        chain = tuple(float(b.period_px) for b in r.plan.chain)
+    elif len(periods) > 1 or view.gray is None:
         r = unwrap_temporal(wrapped, periods, extent_px=extent_px, mask=ok)
         unwrapped, ambiguous = r.unwrapped_phase, r.ambiguous
     else:
@@ -409,7 +487,7 @@ def absolute_phase(view: ViewData, *, extent_px: float, axis: str = "x",
             noise = np.where(den > 0, np.sqrt(num / den), np.nan)
     amb = float((ambiguous & ok & lit).sum() / max(int(lit.sum()), 1))
     return CameraPhase(phase, fine.modulation, fine.background, valid, lit, noise,
-                       float(periods[-1]), n, amb)
+                       float(periods[-1]), n, amb, scheme, chain)
 
 
 # --------------------------------------------------------------------------- rectify
@@ -733,13 +811,15 @@ class StereoResult:
     cloud : dict
         Organised cloud on the rectified camera-1 grid for
         :func:`~fringescan.processing.session.write_cloud_ply`: ``points``
-        (H, W, 3) mm in camera 1's frame, ``valid``, ``normals``, ``intensity``,
+        (H, W, 3) mm in camera 1's frame, ``valid``, ``normals``, ``intensity``
+        (background of the finest period, counts, as the camera-projector path),
         ``modulation``, ``uncertainty`` (1-sigma along the ray, mm).
     quality : dict
         ``n_points``, ``n_lit``, ``valid_fraction`` (of camera 1's modulated
         area, as the camera-projector path names them),
         ``matched_share``, ``inconsistent_share``, ``ambiguous_share_camera1/2``,
-        ``median_modulation``, ``median_uncertainty_mm``, ``baseline_mm``.
+        ``median_modulation``, ``median_uncertainty_mm``, ``baseline_mm``,
+        ``unwrapping`` (the scheme) and, for heterodyne, ``beat_chain`` (its periods).
     rectification : Rectification
     phases : (CameraPhase, CameraPhase)
     """
@@ -767,7 +847,9 @@ def measure_two_camera(view1: ViewData, view2: ViewData, calibration: TwoCameraC
                        min_modulation: float = DEFAULT_MIN_MODULATION,
                        max_jump_mm: float | None = None,
                        max_angle_deg: float = 80.0,
-                       complementary_gray: bool = False) -> StereoResult:
+                       complementary_gray: bool = False,
+                       scheme: str | None = None, eps: float | None = None,
+                       progress: Progress | None = None) -> StereoResult:
     """Measure one view of a two-camera session: phase, rectify, match, triangulate, clean.
 
     Parameters
@@ -786,6 +868,13 @@ def measure_two_camera(view1: ViewData, view2: ViewData, calibration: TwoCameraC
         :func:`~fringescan.processing.geometry.discontinuity_mask`.
     complementary_gray : bool
         :func:`absolute_phase` (Gray-code protocols).
+    scheme : {"temporal", "gray-code", "heterodyne"}, optional
+        Each camera's unwrapping (:func:`absolute_phase`; :func:`unwrapping_scheme`
+        gives a session's).
+    eps : float, optional
+        Heterodyne: ``3 sigma`` of one wrapped map (rad), :func:`absolute_phase`.
+    progress : Progress, optional
+        Updated per stage; ``cancelled()`` checked between them.
 
     Returns
     -------
@@ -802,14 +891,24 @@ def measure_two_camera(view1: ViewData, view2: ViewData, calibration: TwoCameraC
     its 1-sigma is ``sigma_Z |X| / Z``.
     """
     from fringescan.processing.geometry import discontinuity_mask, organized_normals
+    from fringescan.processing.progress import check_cancelled, ensure_progress
 
+    progress = ensure_progress(progress)
     kw = dict(extent_px=extent_px, axis=axis, min_modulation=min_modulation,
-              complementary_gray=complementary_gray)
-    ph1, ph2 = absolute_phase(view1, **kw), absolute_phase(view2, **kw)
+              complementary_gray=complementary_gray, scheme=scheme, eps=eps)
+    progress.update(0.0, "absolute phase of camera 1")
+    ph1 = absolute_phase(view1, **kw)
+    check_cancelled(progress)
+    progress.update(0.3, "absolute phase of camera 2")
+    ph2 = absolute_phase(view2, **kw)
+    check_cancelled(progress)
+    progress.update(0.6, "rectifying and matching equal phase along the rows")
     rect = rectify(calibration.camera1, calibration.camera2)
     r1 = rectify_image(rect, ph1.phase, 0, cubic=True)
     r2 = rectify_image(rect, ph2.phase, 1, cubic=True)
     m = match_phase_rows(r1, r2)
+    check_cancelled(progress)
+    progress.update(0.8, "triangulating from the two cameras")
     pts = triangulate_rectified(rect, m.x2)
     valid = m.valid & np.all(np.isfinite(pts), axis=-1) & (pts[..., 2] > 0)
     pts = np.where(valid[..., None], pts, np.nan)
@@ -818,8 +917,9 @@ def measure_two_camera(view1: ViewData, view2: ViewData, calibration: TwoCameraC
     valid &= keep
     pts = np.where(valid[..., None], pts, np.nan)
     normals = organized_normals(pts) if valid.any() else np.full(pts.shape, np.nan)
-    intensity = rectify_image(rect, view1.white if view1.white is not None
-                              else ph1.background, 0)
+    # the background of the finest period, as the camera-projector path's `intensity` (a white
+    # frame, where there is one, is a + b, not a: the two paths' PLYs would differ in scale)
+    intensity = rectify_image(rect, ph1.background, 0)
     modulation = rectify_image(rect, ph1.modulation, 0)
     s1, s2 = _disparity_sigma(ph1, rect, 0), _disparity_sigma(ph2, rect, 1)
     uncertainty = None
@@ -857,7 +957,11 @@ def measure_two_camera(view1: ViewData, view2: ViewData, calibration: TwoCameraC
                                   if n and uncertainty is not None else None),
         "baseline_mm": round(rect.baseline_mm, 3),
         "method": "two-camera phase matching",
+        "unwrapping": ph1.scheme,
     }
+    if ph1.beat_chain_px:
+        quality["beat_chain"] = " -> ".join(f"{p:.4g}" for p in ph1.beat_chain_px) + " px"
+    progress.update(1.0, f"{n} two-camera points")
     return StereoResult(cloud, quality, rect, (ph1, ph2))
 
 
@@ -964,51 +1068,132 @@ def procam_agreement(result: StereoResult, calibration: TwoCameraCalibration) ->
     return out
 
 
-def process_two_camera_view(session_path: str | os.PathLike, view: int, *,
-                            agreement: bool = True, axis: str | None = None) -> dict:
-    """Measure one view of a two-camera session and write ``results/points.ply``.
+def quality_line(view: int, quality: dict) -> str:
+    r"""One line of a view's two-camera figures, as ``stereo process`` prints it.
 
-    The quality (:attr:`StereoResult.quality`, plus the camera-projector
-    agreement when the calibration has the projector and ``agreement``) goes
-    into the manifest's view entry as ``results.quality``, as ``fringescan
-    process`` does for one camera.
+    States the points, the valid share of camera 1's lit area, each camera's
+    ambiguous share (the fringe orders its unwrapping could not decide: temporal,
+    Gray code or heterodyne beats), the left-right rejections and the median
+    uncertainty; and, when compared, the camera-projector agreement.
+
+    Examples
+    --------
+    >>> line = quality_line(0, {"n_points": 10, "valid_fraction": 0.5,
+    ...     "unwrapping": "heterodyne", "ambiguous_share_camera1": 0.0,
+    ...     "ambiguous_share_camera2": 0.001, "inconsistent_share": 0.0,
+    ...     "median_uncertainty_mm": 0.01})
+    >>> print(line.replace("; ", ";\n"))
+    view 0: 10 points, 50.0 % of the lit area;
+    heterodyne unwrapping, ambiguous orders: camera 1 0.00 %, camera 2 0.10 %;
+    left-right rejected 0.00 %;
+    median uncertainty 0.01 mm
+    """
+    q = quality
+    unc = q.get("median_uncertainty_mm")
+    line = (f"view {view}: {q['n_points']} points, {100 * q['valid_fraction']:.1f} % of the lit "
+            f"area; {q.get('unwrapping', 'temporal')} unwrapping, ambiguous orders: "
+            f"camera 1 {100 * q['ambiguous_share_camera1']:.2f} %, "
+            f"camera 2 {100 * q['ambiguous_share_camera2']:.2f} %; "
+            f"left-right rejected {100 * q.get('inconsistent_share', 0.0):.2f} %; "
+            f"median uncertainty {'unknown' if unc is None else f'{unc:.4g} mm'}")
+    parts = []
+    for cam in ("camera1", "camera2"):
+        med, p95 = q.get(f"agreement_{cam}_median_mm"), q.get(f"agreement_{cam}_p95_mm")
+        if med is not None and p95 is not None:
+            parts.append(f"{cam} {med:+.4f} / {p95:.4f} mm")
+    if parts:
+        line += "; camera-projector minus two-camera depth (median / p95): " + ", ".join(parts)
+    return line
+
+
+def process_stereo_view(session_path: str | os.PathLike, view: int,
+                        progress: Progress | None = None, *, agreement: bool = True,
+                        axis: str | None = None, eps: float | None = None) -> dict:
+    """Measure one view of a two-camera session, write ``results/points.ply`` and its quality.
+
+    The two-camera counterpart of ``plugins.builtin.process_view`` (what the
+    window's worker calls per view): it does not raise on an empty or mostly
+    invalid result but returns the reason as ``problem`` (stored in the
+    manifest too), so the caller can flag the view. The caller holds the
+    session's lock (:func:`~fringescan.processing.locking.session_lock`), as
+    for one camera.
+
+    Parameters
+    ----------
+    session_path : path-like
+        A two-camera session folder (manifest ``cameras``).
+    view : int
+        View index.
+    progress : Progress, optional
+        ``update(fraction, message)`` per stage; ``cancelled()`` is checked
+        between stages (raises :class:`~fringescan.processing.progress.Cancelled`).
+    agreement : bool
+        Also triangulate each camera with the projector, when the calibration
+        has it, and report the depth agreement (:func:`procam_agreement`).
+    axis : {"x", "y"}, optional
+        Fringe axis; default the protocol's.
+    eps : float, optional
+        Heterodyne protocols: ``3 sigma`` of one wrapped map (rad), checked
+        against the beat chain and setting its ambiguity margins
+        (:func:`absolute_phase`); None: margin ``pi / 4``, no check.
+
+    Each camera is unwrapped as the protocol asks (:func:`unwrapping_scheme`:
+    temporal, Gray code or heterodyne beats).
 
     Returns
     -------
     dict
-        ``path`` (the PLY), ``quality``, ``agreement`` (or None).
+        ``path`` (the PLY, a str, or None when empty), ``paths`` (list of str),
+        ``n_points`` (int), ``quality`` (flat dict of numbers and strings, as
+        stored in the manifest: :attr:`StereoResult.quality` plus
+        ``agreement_cameraK_{median,rms,p95}_mm``), ``quality_text``
+        (:func:`quality_line`), ``problem`` (str or None) and ``agreement``
+        (per camera, or None).
 
     Raises
     ------
     SessionError
-        A one-camera session, missing frames or calibration, or a result that
-        is empty or covers less than :data:`MIN_VALID_FRACTION` of the lit
-        area (the figures are stored first, so the reason can be read).
+        A one-camera session, missing frames or calibration, or no projector size.
+    ValueError
+        Periods that cannot unwrap the projector's extent (named, with the fix).
+    Cancelled
+        When ``progress.cancelled()``.
     """
+    from fringescan.processing.progress import SubProgress, check_cancelled, ensure_progress
+
+    progress = ensure_progress(progress)
+    progress.update(0.0, "reading both cameras' frames")
     session = Session.open(session_path)
     cal = two_camera_calibration(session)
     v1, v2 = load_two_camera_view(session, view)
+    check_cancelled(progress)
     proto = session.manifest.get("protocol") or {}
     axis = axis or str(proto.get("axis", "x"))
-    prj = session.manifest.get("projector") or {}
-    extent = prj.get("width" if axis == "x" else "height")
-    if not extent:
-        if cal.projector is None:
-            raise SessionError(f"{session.root}: the manifest's projector has no "
-                               f"{'width' if axis == 'x' else 'height'} and the calibration no "
-                               "projector: the extent along the fringes is needed to unwrap")
-        extent = cal.projector.size[0 if axis == "x" else 1]
-    result = measure_two_camera(v1, v2, cal, extent_px=float(extent), axis=axis,
-                                complementary_gray=bool(proto.get("complementary_gray")))
+    extent = _session_extent(session, cal, axis)
+    scheme = unwrapping_scheme(proto)
+    try:
+        result = measure_two_camera(v1, v2, cal, extent_px=float(extent), axis=axis,
+                                    complementary_gray=bool(proto.get("complementary_gray")),
+                                    scheme=scheme, eps=eps,
+                                    progress=SubProgress(progress, 0.1, 0.8))
+    except ValueError as exc:
+        if "cannot unwrap" not in str(exc) and "amplifies the noise" not in str(exc):
+            raise
+        raise ValueError(f"{exc} (projector extent {extent:g} px along {axis!r}, from the "
+                         "session's projector size; protocol "
+                         f"{proto.get('name', '?')!r}, {scheme} unwrapping)") from None
     q = dict(result.quality)
     agree = None
     if agreement and cal.projector is not None and q["n_points"]:
+        progress.update(0.8, "camera-projector agreement")
         agree = procam_agreement(result, cal)
         for cam, a in agree.items():
             for k in ("median_mm", "rms_mm", "p95_mm"):
                 q[f"agreement_{cam}_{k}"] = None if a[k] is None else round(a[k], 5)
+    check_cancelled(progress)
     path = None
     if q["n_points"]:
+        progress.update(0.9, "writing results/points.ply")
         path = session.write_point_cloud(view, result.cloud)
     problem = None
     if q["n_points"] == 0:
@@ -1024,6 +1209,47 @@ def process_two_camera_view(session_path: str | os.PathLike, view: int, *,
         stored["problem"] = problem
     entry.setdefault("results", {})["quality"] = stored
     session.save_manifest()
-    if problem:
-        raise SessionError(f"view {view}: {problem}")
-    return {"path": path, "quality": q, "agreement": agree}
+    progress.update(1.0, f"view {view}: {q['n_points']} points")
+    return {"path": None if path is None else os.fspath(path),
+            "paths": [] if path is None else [os.fspath(path)],
+            "n_points": int(q["n_points"]), "quality": stored,
+            "quality_text": quality_line(view, stored), "problem": problem,
+            "agreement": agree}
+
+
+def _session_extent(session: Session, cal: TwoCameraCalibration, axis: str) -> float:
+    """The projector's extent along the fringes (px): the manifest's, else the calibration's."""
+    prj = session.manifest.get("projector") or {}
+    extent = prj.get("width" if axis == "x" else "height")
+    if not extent:
+        if cal.projector is None:
+            raise SessionError(f"{session.root}: the manifest's projector has no "
+                               f"{'width' if axis == 'x' else 'height'} and the calibration no "
+                               "projector: the extent along the fringes is needed to unwrap")
+        extent = cal.projector.size[0 if axis == "x" else 1]
+    return float(extent)
+
+
+def process_two_camera_view(session_path: str | os.PathLike, view: int, *,
+                            agreement: bool = True, axis: str | None = None,
+                            eps: float | None = None) -> dict:
+    """Measure one view of a two-camera session and write ``results/points.ply``.
+
+    :func:`process_stereo_view`, raising on an empty or mostly invalid result.
+
+    Returns
+    -------
+    dict
+        As :func:`process_stereo_view`.
+
+    Raises
+    ------
+    SessionError
+        As :func:`process_stereo_view`, and a result that is empty or covers
+        less than :data:`MIN_VALID_FRACTION` of the lit area (the figures are
+        stored first, so the reason can be read).
+    """
+    out = process_stereo_view(session_path, view, agreement=agreement, axis=axis, eps=eps)
+    if out["problem"]:
+        raise SessionError(f"view {view}: {out['problem']}")
+    return out

@@ -2,9 +2,10 @@
 
 The truths: analytic phase rows for the matcher, points projected by known
 pinhole models for the rectification, and the virtual rig with a second camera
-(its mesh, its true models) for the measurements. Quarter resolution
-(320 x 256, the default field of view) for the fast tests; the accuracy targets
-of the camera-projector path at full resolution in the slow ones.
+(its mesh, its true models, its true projector column per camera pixel) for the
+measurements, with each unwrapping scheme (temporal, Gray code, heterodyne). Quarter
+resolution (320 x 256, the default field of view) for the fast tests; the accuracy
+targets of the camera-projector path at full resolution in the slow ones.
 """
 
 from __future__ import annotations
@@ -21,11 +22,13 @@ from fringescan.processing.camera import PinholeModel, look_at
 from fringescan.processing.patterns import PROTOCOLS
 from fringescan.processing.session import Session, SessionError, read_ply
 from fringescan.processing.stereo import (
+    absolute_phase,
     is_two_camera_manifest,
     load_two_camera_view,
     match_phase_rows,
     measure_two_camera,
     procam_agreement,
+    process_stereo_view,
     process_two_camera_view,
     rectify,
     triangulate_rectified,
@@ -317,47 +320,257 @@ def test_graph_nodes(sphere_session):
     assert pts.ndim == 3 and np.isfinite(pts[out["st"]["points"]["valid"]]).all()
 
 
+# --------------------------------------------------------------------------- heterodyne
+def _order_errors(ph, rig, camera: int) -> tuple[int, int, float]:
+    """A camera's absolute phase against the rig's true projector column: (pixels compared,
+    whole periods off, median |error| px). A wrong fringe order is a whole period off
+    (36 px for heterodyne-3f); the phase noise is ~0.05 px, so P/2 separates them."""
+    gt = rig.ground_truth(camera)
+    ok = ph.valid & gt.mask
+    d = np.abs(ph.phase * ph.period_px / (2 * np.pi) - gt.projector_uv[..., 0])[ok]
+    return int(ok.sum()), int(np.sum(d > ph.period_px / 2)), float(np.median(d))
+
+
+@pytest.fixture(scope="module")
+def heterodyne_session(tmp_path_factory):
+    rig = VirtualRig("sphere", RigConfig(**SMALL, second_camera=SECOND), rng=0)
+    root = tmp_path_factory.mktemp("het") / "sphere"
+    render_two_camera_session(rig, root, PROTOCOLS["heterodyne-3f"], seed=1)
+    return rig, root
+
+
+def test_heterodyne_phase_of_each_camera_has_no_order_error(heterodyne_session):
+    """heterodyne-3f (64, 58, 53 fringes across 2304 px: 36 ... 43.5 px) unwrapped per camera
+    through the beat chain 2304 -> 384 -> 36 px: against the rig's true projector column every
+    valid pixel of both cameras has its fringe order, and none of the sphere is lost to it."""
+    rig, root = heterodyne_session
+    s = Session.open(root)
+    v1, v2 = load_two_camera_view(s, 0)
+    for cam, v in enumerate((v1, v2)):
+        ph = absolute_phase(v, extent_px=1920.0, scheme="heterodyne")
+        assert ph.scheme == "heterodyne"
+        assert ph.beat_chain_px == pytest.approx((2304.0, 384.0, 36.0))
+        n, wrong, med = _order_errors(ph, rig, cam)
+        # camera 1 sees ~3000 lit sphere pixels at this size, camera 2 ~1400 (measured)
+        assert n > 1000 and wrong == 0, (cam, n, wrong)
+        # 4-step noise ~0.01 rad at 36 px is 0.06 px; 8-bit fringes add a few hundredths
+        assert med < 0.5
+        # every lit, unsaturated pixel got an order: nothing ambiguous at this noise (the
+        # chain's worst residual is 14.4 x 0.01 rad, 20 sd inside the pi/4 margin)
+        assert ph.ambiguous_share < 0.01
+    # the temporal unwrapper cannot start from these periods: refused, not guessed
+    with pytest.raises(ValueError, match="the period list cannot unwrap"):
+        absolute_phase(v1, extent_px=1920.0, scheme="temporal")
+
+
+def test_heterodyne_two_camera_sphere_against_the_truth(heterodyne_session):
+    """The full path (process_stereo_view) on the heterodyne session: the sphere as the
+    temporal test bounds it, the ambiguous share per camera in the quality and its line,
+    and the camera-projector agreement of both cameras."""
+    rig, root = heterodyne_session
+    out = process_stereo_view(root, 0)
+    q = out["quality"]
+    assert out["problem"] is None and q["unwrapping"] == "heterodyne"
+    assert q["beat_chain"] == "2304 -> 384 -> 36 px"
+    assert q["ambiguous_share_camera1"] < 0.01 and q["ambiguous_share_camera2"] < 0.01
+    assert "heterodyne unwrapping, ambiguous orders: camera 1 " in out["quality_text"]
+    assert "camera 2 " in out["quality_text"]
+    stored = Session.open(root).views[0]["results"]["quality"]
+    assert stored["unwrapping"] == "heterodyne" and "ambiguous_share_camera2" in stored
+    ply = read_ply(out["path"])
+    pts = np.stack([ply["x"], ply["y"], ply["z"]], 1).astype(np.float64)
+    # the temporal path's counts at this size (> 1500 points, over half the lit area); the PLY
+    # drops the outline's points, whose normal is undefined (measured 1497 of 1655)
+    assert q["n_points"] > 1500 and q["valid_fraction"] > 0.5
+    assert pts.shape[0] > 0.8 * q["n_points"]
+    res = np.linalg.norm(pts - SPHERE_CENTRE, axis=1) - 50.0
+    # the bounds of test_sphere_quarter_resolution_against_the_truth (same rig and size; a
+    # wrong order would put a point 36 px of projector, ~17 mm, off the sphere)
+    assert abs(np.median(res)) < 0.03
+    assert np.percentile(np.abs(res), 99) < 0.5
+    for cam in ("camera1", "camera2"):
+        a = out["agreement"][cam]
+        assert a["n"] > 500 and abs(a["median_mm"]) < 0.03 and a["p95_mm"] < 0.5, a
+        assert f"agreement_{cam}_median_mm" in q
+
+
+def test_heterodyne_periods_that_cannot_unwrap_are_refused_by_name(heterodyne_session,
+                                                                  tmp_path, capsys):
+    import shutil
+
+    _, root = heterodyne_session
+    copy = tmp_path / "wide"
+    shutil.copytree(root, copy)
+    m = json.loads((copy / "session.json").read_text())
+    m["projector"]["width"] = 5000  # the 2304 px beat of beats holds 2.17 fringes across it
+    (copy / "session.json").write_text(json.dumps(m))
+    before = (copy / "session.json").read_text()
+    with pytest.raises(ValueError, match=r"cannot unwrap the 5000 px extent: the coarsest beat "
+                                         r"\(2304 px\).*heterodyne unwrapping"):
+        process_stereo_view(copy, 0)
+    assert main(["stereo", "process", str(copy)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("fringescan: error: view 0: periods [43.4717, 39.7241, 36] px "
+                          "cannot unwrap the 5000 px extent")
+    assert (copy / "session.json").read_text() == before  # refused before anything is written
+    # noise the chain would amplify past pi/2 (gains 13.49 and 14.4, so eps <= (pi/2) / 14.4 =
+    # 0.109 rad): refused at its first step, 0.15 x 13.49 = 2.02 rad
+    with pytest.raises(ValueError, match=r"the step from the 2304 px to the 384 px map "
+                                         r"amplifies the noise 13.5 x.*eps <= 0.109 rad"):
+        process_stereo_view(root, 0, eps=0.15)
+
+
+def test_process_stereo_view_reports_progress_and_cancels(heterodyne_session):
+    from fringescan.processing.progress import Cancelled, RecordingProgress
+
+    _, root = heterodyne_session
+    p = RecordingProgress()
+    out = process_stereo_view(root, 0, p, agreement=False)
+    fractions = [f for f, _ in p.updates]
+    assert fractions == sorted(fractions) and fractions[0] == 0.0 and fractions[-1] == 1.0
+    assert any("camera 2" in msg for _, msg in p.updates)
+    assert set(out) == {"path", "paths", "n_points", "quality", "quality_text", "problem",
+                        "agreement"}
+    assert out["paths"] == [out["path"]] and out["agreement"] is None
+    with pytest.raises(Cancelled):
+        process_stereo_view(root, 0, RecordingProgress(cancel_after=2))
+
+
+@pytest.fixture(scope="module")
+def scheme_sessions(tmp_path_factory):
+    """One two-camera session per unwrapping scheme, and a one-camera session (160 x 128)."""
+    from fringescan.devices.rig import save_rig_file, virtual_rig_spec
+
+    base = tmp_path_factory.mktemp("schemes")
+    out = {}
+    for name in ("fast-4step", "graycode-4step", "heterodyne-3f"):
+        out[name] = base / name
+        assert main(["stereo", "scan", str(out[name]), "--camera-size", "160x128",
+                     "--protocol", name, "--quiet"]) == 0
+    rig = base / "rig.yml"
+    save_rig_file(rig, virtual_rig_spec("sphere", 0, {"camera_size": [160, 128],
+                                                      "camera_f_px": 2835 / 8}))
+    out["one-camera"] = base / "one"
+    assert main(["scan", str(out["one-camera"]), "--rig", str(rig), "--views", "1",
+                 "--protocol", "fast-4step", "--quiet"]) == 0
+    assert main(["process", str(out["one-camera"]), "--quiet"]) == 0
+    return out
+
+
+@pytest.mark.parametrize("name", ["fast-4step", "graycode-4step", "heterodyne-3f"])
+def test_each_scheme_gives_the_camera_projector_paths_outputs(scheme_sessions, name, capsys):
+    """Every scheme writes the PLY fields of the camera-projector path (points, normals,
+    intensity, modulation, per-point uncertainty, the organised pixel), cleans with its
+    defaults, states the ambiguous share per camera and compares with the projector."""
+    from fringescan.plugins.builtin import CleanCloudNode
+
+    assert main(["stereo", "process", str(scheme_sessions[name])]) == 0
+    line = capsys.readouterr().out
+    scheme = {"fast-4step": "temporal", "graycode-4step": "gray-code"}.get(name, "heterodyne")
+    assert f"{scheme} unwrapping, ambiguous orders: camera 1 " in line
+    assert "camera-projector minus two-camera depth" in line and "camera2 " in line
+    ply = read_ply(scheme_sessions[name] / "view_000" / "results" / "points.ply")
+    one = read_ply(scheme_sessions["one-camera"] / "view_000" / "results" / "points.ply")
+    assert set(ply) == set(one), (sorted(ply), sorted(one))
+    assert np.all(np.isfinite(ply["uncertainty"])) and np.all(ply["uncertainty"] > 0)
+    # intensity is the finest period's background in both paths (counts of a 14-bit camera)
+    assert 0 < np.median(ply["intensity"]) < 2 ** 14 and np.all(np.isfinite(ply["intensity"]))
+    q = Session.open(scheme_sessions[name]).views[0]["results"]["quality"]
+    # the temporal scheme's 0.37 at this size (the outline, lost to the left-right check and
+    # the normals, is a larger share of 160 x 128 than of 320 x 256's 0.55)
+    assert q["unwrapping"] == scheme and q["valid_fraction"] > 0.3, q
+    for cam in ("camera1", "camera2"):
+        assert q[f"agreement_{cam}_median_mm"] is not None
+    # the same cleaning: the clean step's defaults
+    defaults = {p.name: p.default for p in CleanCloudNode.params}
+    import inspect
+
+    sig = inspect.signature(measure_two_camera).parameters
+    assert sig["max_angle_deg"].default == defaults["max_angle_deg"]
+    assert sig["max_jump_mm"].default == defaults["max_jump_mm"]
+    print(f"\n{name}: {line.strip()}")
+
+
+@pytest.mark.parametrize("name", ["graycode-4step", "heterodyne-3f"])
+def test_graph_nodes_unwrap_as_the_protocol_asks(scheme_sessions, name):
+    """The graph's stereo.measure gives process_stereo_view's result for every scheme (the
+    Gray code's complementary bit and the heterodyne beats come from the protocol)."""
+    from fringescan.plugins.graph import Graph
+    from fringescan.plugins.registry import Registry
+    from fringescan.plugins.stereo_nodes import NODES
+
+    reg = Registry()
+    for cls in NODES:
+        assert reg.register(cls)
+    g = Graph(registry=reg)
+    g.add_node("source.two_camera_view", {"path": str(scheme_sessions[name]), "view": 0},
+               node_id="src")
+    g.add_node("stereo.measure", {"agreement": False}, node_id="st")
+    g.connect("src.frames", "st.frames")
+    q = g.execute()["st"]["quality"]
+    ref = process_stereo_view(scheme_sessions[name], 0, agreement=False)["quality"]
+    assert q["unwrapping"] == ref["unwrapping"]
+    assert q["n_points"] == ref["n_points"] and q["valid_fraction"] > 0.3
+
+
 # --------------------------------------------------------------------------- accuracy targets
-def _full_resolution(obj: str, tmp_path, seed: int = 1):
+def _full_resolution(obj: str, tmp_path, seed: int = 1, protocol: str = "thesis-cylinder"):
     rig = VirtualRig(obj, RigConfig(second_camera=SECOND), rng=0)
-    render_two_camera_session(rig, tmp_path / obj, PROTOCOLS["thesis-cylinder"], seed=seed)
+    render_two_camera_session(rig, tmp_path / obj, PROTOCOLS[protocol], seed=seed)
     out = process_two_camera_view(tmp_path / obj, 0)
     ply = read_ply(out["path"])
-    return np.stack([ply["x"], ply["y"], ply["z"]], axis=1).astype(np.float64), out
+    pts = np.stack([ply["x"], ply["y"], ply["z"]], axis=1).astype(np.float64)
+    if protocol.startswith("heterodyne"):
+        # 0 order errors on the rendered scene: each camera's phase against the rig's truth
+        v1, v2 = load_two_camera_view(Session.open(tmp_path / obj), 0)
+        for cam, v in enumerate((v1, v2)):
+            n, wrong, med = _order_errors(absolute_phase(v, extent_px=1920.0,
+                                                         scheme="heterodyne"), rig, cam)
+            print(f"\ncamera {cam + 1}: {n} pixels, {wrong} order errors, median "
+                  f"|u - u_true| {med:.4f} px")
+            assert n > 10000 and wrong == 0 and med < 0.5
+        assert out["quality"]["ambiguous_share_camera1"] < 0.01
+        assert out["quality"]["ambiguous_share_camera2"] < 0.01
+    return pts, out
 
 
 @pytest.mark.slow
-def test_sphere_diameter_full_resolution(tmp_path):
+@pytest.mark.parametrize("protocol", ["thesis-cylinder", "heterodyne-3f"])
+def test_sphere_diameter_full_resolution(tmp_path, protocol):
     """The 100 mm sphere by two cameras: diameter within 0.05 mm (the camera-projector target).
 
-    Measured 99.983 mm over 3.6e4 points (seed 1; the camera-projector path on the same
-    frames 99.982 mm); the
+    Measured 99.983 mm over 3.6e4 points (thesis-cylinder, seed 1; the camera-projector path
+    on the same frames 99.982 mm), 99.987 mm over 3.6e4 points with heterodyne-3f; the
     mesh's facets alone make it 0.019 mm small. ~4e4 points at ~0.02 mm each fix the centre
     and radius of a cap to ~0.005 mm, so 0.05 mm leaves room for the facets and noise.
     """
-    pts, out = _full_resolution("sphere", tmp_path)
+    pts, out = _full_resolution("sphere", tmp_path, protocol=protocol)
     d = 2 * fit_sphere(pts).radius
-    print(f"\ntwo-camera sphere: diameter {d:.4f} mm ({d - 100:+.4f} mm), "
+    print(f"\ntwo-camera sphere ({protocol}): diameter {d:.4f} mm ({d - 100:+.4f} mm), "
           f"{pts.shape[0]} points, agreement {out['agreement']}")
     assert abs(d - 100.0) < 0.05
 
 
 @pytest.mark.slow
-def test_cylinder_radius_full_resolution(tmp_path):
+@pytest.mark.parametrize("protocol", ["thesis-cylinder", "heterodyne-3f"])
+def test_cylinder_radius_full_resolution(tmp_path, protocol):
     """The thesis's 254 mm cylinder by two cameras: Eq. 6.1 radius within 0.05 %.
 
     The estimator and the bound of tests/test_measurement.py (0.064 mm = 0.05 % of 127 mm,
     degree-8 polynomial over +-60 mm about the apex, r(x) averaged over +-20 mm; a
     least-squares cylinder over every point within 0.01 mm). Measured: Eq. 6.1 126.974 mm
-    (-0.021 %), cylinder fit 126.9986 mm over 4.3e5 points (seed 1).
+    (-0.021 %), cylinder fit 126.9986 mm over 4.3e5 points (thesis-cylinder, seed 1);
+    heterodyne-3f 126.9905 mm (-0.0075 %), fit 126.9995 mm over 4.3e5 points: its 8-bit
+    fringes, which bias the camera-projector radius by ~+0.1 % (patterns.py), do not show
+    here (both cameras see the same distorted phase, so matching equal phase cancels it).
     """
-    pts, out = _full_resolution("cylinder", tmp_path)
+    pts, out = _full_resolution("cylinder", tmp_path, protocol=protocol)
     apex_x = pts[np.argmin(pts[:, 2]), 0]
     sel = pts[np.abs(pts[:, 0] - apex_x) < 60.0]
     r61 = radius_of_curvature(sel[:, 0], sel[:, 2], degree=8, at=apex_x, average_over=20.0)
     fit = fit_cylinder(pts, axis_guess=np.array([0.0, 1.0, 0.0]))
-    print(f"\ntwo-camera cylinder: Eq. 6.1 radius {r61:.4f} mm ({100 * (r61 / 127 - 1):+.4f} %), "
-          f"fit {fit.radius:.4f} mm (rms {fit.rms:.4f} mm, {pts.shape[0]} points), "
-          f"agreement {out['agreement']}")
+    print(f"\ntwo-camera cylinder ({protocol}): Eq. 6.1 radius {r61:.4f} mm "
+          f"({100 * (r61 / 127 - 1):+.4f} %), fit {fit.radius:.4f} mm (rms {fit.rms:.4f} mm, "
+          f"{pts.shape[0]} points), agreement {out['agreement']}")
     assert abs(r61 - 127.0) / 127.0 < 0.0005
     assert abs(fit.radius - 127.0) < 0.01
