@@ -15,7 +15,10 @@ viewport, the image views, the processing-graph editor and the live camera
 image; File menu for projects (new, open, save, recent), sessions, graphs and
 exports (the stitched mesh as STL/PLY/OBJ/GLB/STEP, shown clouds and meshes as
 PLY/OBJ/STL/VTP, screenshots); Session menu for the work with its keys
-(:data:`SHORTCUTS`); Help menu with the keyboard shortcuts and About.
+(:data:`SHORTCUTS`); View menu with the standard views, the docks and Show rig
+(each camera's and the projector's frustum and the turntable axis, from the
+session's calibration: :mod:`fringescan.app.rig_view`); Help menu with the
+keyboard shortcuts and About.
 
 The window remembers its geometry, its docks and the last project
 (``QSettings``), asks before closing while work runs or edits are unsaved
@@ -232,6 +235,9 @@ class MainWindow(QMainWindow):
         self.session_panel.export_finished.connect(self._export_finished)
         self.session_panel.view_processed.connect(self._draw_processed_view)
         self._readers: list[_CloudReader] = []
+        self.rig: Any = None  # the RigGeometry drawn by View > Show rig (None: not shown)
+        self._rig_names: list[str] = []
+        self.viewport.clouds_shown.connect(lambda *_: self._refresh_rig())
         self._build_menus()
         self.statusBar().showMessage("ready")
         self._viewport_started = False
@@ -351,6 +357,14 @@ class MainWindow(QMainWindow):
             self._action(v, f"Look from the {name}\t{i + 1}",
                          lambda n=name: self.viewport.set_standard_view(n))
         self._action(v, "Reset view\tR", self.viewport.reset_view)
+        # off by default: shown, the devices widen what Reset view frames (the object shrinks)
+        self.show_rig_action = QAction("Show rig (cameras, projector, turntable axis)", self)
+        self.show_rig_action.setCheckable(True)
+        self.show_rig_action.setStatusTip("draw each camera's and the projector's frustum and "
+                                          "the turntable axis from the session's calibration, "
+                                          "in the clouds' frame (camera 1's), mm")
+        self.show_rig_action.toggled.connect(self.show_rig)
+        v.addAction(self.show_rig_action)
         v.addSeparator()
         for dock in (self.session_dock, self.section_dock, self.edit_dock):
             v.addAction(dock.toggleViewAction())  # a closed dock comes back from here
@@ -592,6 +606,66 @@ class MainWindow(QMainWindow):
         else:
             self._show_results(path)
 
+    # ----------------------------------------------------------------- the rig in the 3D view
+    def show_rig(self, visible: bool = True) -> Any:
+        """View > Show rig: the session's cameras, projector and turntable axis in the 3D view.
+
+        Each device's frustum (apex at its optical centre, edges through its
+        image corners, out to the object's depth) and the turntable axis when
+        calibrated, labelled, in camera 1's frame: where the view clouds are
+        drawn (:mod:`fringescan.app.rig_view`). Returns the drawn
+        ``RigGeometry``, or None (hidden, no session, or no calibration: the
+        status bar says why).
+        """
+        if bool(visible) != self.show_rig_action.isChecked():
+            self.show_rig_action.setChecked(bool(visible))  # toggled calls back here
+            return self.rig
+        from fringescan.app.rig_view import draw_rig, remove_rig, session_rig
+        from fringescan.processing.session import SessionError
+
+        plotter = self.viewport.plotter
+        if plotter is None:  # before the window shows: _show_results draws it once it starts
+            if not (visible and self.isVisible()):
+                return None
+            plotter = self.viewport.ensure_interactor()
+        remove_rig(plotter, self._rig_names)
+        self._rig_names, self.rig = [], None
+        path = self.session_panel.session_path
+        if visible and path:
+            try:
+                geometry = session_rig(path, working_point=self._shown_centre())
+            except (SessionError, ValueError, OSError) as exc:
+                self.statusBar().showMessage(f"no rig to show: {exc}", 15000)
+            else:
+                self._rig_names = draw_rig(plotter, geometry)
+                self.rig = geometry
+                names = ", ".join(f.label.split(" (")[0] for f in geometry.frustums)
+                self.statusBar().showMessage(
+                    f"rig: {names}{', turntable axis' if geometry.axis is not None else ''} "
+                    f"in {geometry.frame}; {'; '.join(geometry.notes)}", 15000)
+        elif visible:
+            self.statusBar().showMessage("no rig to show: open or capture a session first", 10000)
+        plotter.render()
+        return self.rig
+
+    def _refresh_rig(self) -> None:
+        """Redraw a shown rig (a new session, or clouds that set the frustums' depth)."""
+        if self.show_rig_action.isChecked():
+            self.show_rig(True)
+
+    def _shown_centre(self) -> np.ndarray | None:
+        """Centre (mm) of the clouds and meshes shown, or None when nothing is."""
+        boxes = []
+        for name in self.viewport.actor_names():
+            data = self.viewport.dataset(name)
+            if data.n_points:
+                boxes.append(np.asarray(data.bounds, dtype=np.float64).reshape(3, 2))
+        if not boxes:
+            return None
+        lo = np.min([b[:, 0] for b in boxes], axis=0)
+        hi = np.max([b[:, 1] for b in boxes], axis=0)
+        return (lo + hi) / 2
+
     def _show_results(self, path: str) -> None:
         """Show a session's view clouds and, when it has one, its textured model."""
         if path != self.session_panel.session_path:
@@ -607,6 +681,7 @@ class MainWindow(QMainWindow):
         if "model" in self.viewport.actor_names():
             self.viewport.remove("model")
         self.viewport.show_model(path)
+        self._refresh_rig()
 
     def _start_live(self, obj: str, exposure_ms: float) -> None:
         """Show the live camera image of the session panel's rig (its object and exposure)."""
@@ -709,9 +784,13 @@ class MainWindow(QMainWindow):
                       None)
         if session is not None and frames is not None:
             from fringescan.app.viewport import cloud_in_object_frame
+            from fringescan.processing.session import SessionError
 
-            cal = session.calibration
-            if cal.turntable_axis_point is not None:
+            try:
+                cal = session.calibration
+            except SessionError:  # e.g. a two-camera calibration without the projector
+                cal = None
+            if cal is not None and cal.turntable_axis_point is not None:
                 pts = cloud_in_object_frame(pts, float(frames["angle_deg"] or 0.0),
                                             cal.turntable_axis_point,
                                             cal.turntable_axis_direction)
@@ -752,7 +831,9 @@ class MainWindow(QMainWindow):
                              "point_size": float(self.viewport.point_size.value()),
                              "tab": int(self.tabs.currentIndex()),
                              "selected_view": self.session_panel.selected_view(),
-                             "image_kind": self.images.kind.currentText()})
+                             "image_kind": self.images.kind.currentText(),
+                             "image_camera": self.images.camera.currentIndex(),
+                             "show_rig": self.show_rig_action.isChecked()})
 
     def save_project(self, path: str | os.PathLike) -> Path:
         """Write the project file and remember it in the recent files."""
@@ -787,6 +868,9 @@ class MainWindow(QMainWindow):
             self.viewport.set_camera_state(v["camera"])
         if v.get("image_kind"):
             self.images.kind.setCurrentText(v["image_kind"])
+        if v.get("image_camera") is not None:
+            self.images.camera.setCurrentIndex(int(v["image_camera"]))
+        self.show_rig_action.setChecked(bool(v.get("show_rig", False)))
         if v.get("selected_view") is not None and proj.session:
             self.session_panel.select_view(int(v["selected_view"]))
         self.tabs.setCurrentIndex(int(v.get("tab", 0)))
@@ -802,6 +886,7 @@ class MainWindow(QMainWindow):
         self.session_panel.folder.setText("")
         self.session_panel.ring.set_views({}, {})
         self.viewport.clear()
+        self._refresh_rig()  # no session: the rig goes
         self.images.set_session(None)
         self.editor.new_graph(_default_graph_document())
         self._saved_state = self._edit_state()
