@@ -1147,8 +1147,10 @@ def process_stereo_view(session_path: str | os.PathLike, view: int,
         ``n_points`` (int), ``quality`` (flat dict of numbers and strings, as
         stored in the manifest: :attr:`StereoResult.quality` plus
         ``agreement_cameraK_{median,rms,p95}_mm``), ``quality_text``
-        (:func:`quality_line`), ``problem`` (str or None) and ``agreement``
-        (per camera, or None).
+        (:func:`quality_line`), ``problem`` (str or None), ``agreement``
+        (per camera, or None) and ``maps`` (``{"cameras": [maps of camera 1,
+        of camera 2]}``: unwrapped and wrapped phase, modulation as float32,
+        mask as bool; what the window's Images tab shows).
 
     Raises
     ------
@@ -1214,7 +1216,14 @@ def process_stereo_view(session_path: str | os.PathLike, view: int,
             "paths": [] if path is None else [os.fspath(path)],
             "n_points": int(q["n_points"]), "quality": stored,
             "quality_text": quality_line(view, stored), "problem": problem,
-            "agreement": agree}
+            "agreement": agree,
+            # each camera's maps for the window's Images tab, in float32 (half the bytes
+            # through the worker's queue; 1e-7 relative is far below the phase noise)
+            "maps": {"cameras": [
+                {"unwrapped": ph.phase.astype(np.float32),
+                 "wrapped": np.angle(np.exp(1j * ph.phase)).astype(np.float32),
+                 "modulation": ph.modulation.astype(np.float32), "mask": ph.valid}
+                for ph in result.phases]}}
 
 
 def _session_extent(session: Session, cal: TwoCameraCalibration, axis: str) -> float:

@@ -430,8 +430,16 @@ def test_process_stereo_view_reports_progress_and_cancels(heterodyne_session):
     assert fractions == sorted(fractions) and fractions[0] == 0.0 and fractions[-1] == 1.0
     assert any("camera 2" in msg for _, msg in p.updates)
     assert set(out) == {"path", "paths", "n_points", "quality", "quality_text", "problem",
-                        "agreement"}
+                        "agreement", "maps"}
     assert out["paths"] == [out["path"]] and out["agreement"] is None
+    # each camera's maps for the window, the shape of its frames; the mask where the phase is
+    m1, m2 = out["maps"]["cameras"]
+    for m in (m1, m2):
+        assert m["unwrapped"].dtype == np.float32 and m["mask"].dtype == bool
+        assert m["unwrapped"].shape == m["mask"].shape == m["modulation"].shape
+        assert np.isfinite(m["unwrapped"][m["mask"]]).all()
+        w = m["wrapped"][m["mask"]]
+        assert (np.abs(w) <= np.pi + 1e-6).all()
     with pytest.raises(Cancelled):
         process_stereo_view(root, 0, RecordingProgress(cancel_after=2))
 
