@@ -18,11 +18,16 @@ from numba import njit, prange
 # thread), and it avoids the warning numba gives for an older TBB on the machine.
 numba.config.THREADING_LAYER_PRIORITY = ["omp", "tbb", "workqueue"]
 
+# Every kernel has nogil=True: the window runs graph nodes on a worker thread, and a
+# kernel holding the GIL would stall the GUI's event loop for its whole run.
+# error_model="numpy" where a kernel divides: a float division by zero gives inf/NaN as
+# IEEE says (each such case is selected away after) instead of numba's Python check, a
+# branch per division that keeps the loop from vectorising.
 _TWO_PI = 2.0 * np.pi
 _INV_2PI = 1.0 / _TWO_PI
 
 
-@njit(parallel=True, cache=True)
+@njit(parallel=True, nogil=True, cache=True)
 def temporal_unwrap_kernel(maps, mask, ratios, d_cycles, inv_thr, cut_cycles,
                            out_phase, out_order, out_ambiguous):  # pragma: no cover - compiled
     """Hierarchical temporal unwrapping, see :func:`fringescan.processing.unwrap.unwrap_temporal`.
@@ -40,13 +45,13 @@ def temporal_unwrap_kernel(maps, mask, ratios, d_cycles, inv_thr, cut_cycles,
         k = np.empty(W)
         res = np.zeros(W)
         row0 = maps[0][r]
+        mrow = mask[r]
         for col in range(W):
             f = row0[col] * _INV_2PI
             kk = np.floor(f + d_cycles)
-            c[col] = f - kk  # coarsest phase made absolute, in cycles
+            # coarsest phase made absolute, in cycles (selects, not branches: vectorised)
+            c[col] = f - kk if mrow[col] else np.nan
             k[col] = -kk  # fringe order of the coarsest map itself (n == 1)
-            if not mask[r, col]:
-                c[col] = np.nan
         if cut_cycles > 0:
             for col in range(W):
                 t = c[col] + d_cycles
@@ -61,19 +66,15 @@ def temporal_unwrap_kernel(maps, mask, ratios, d_cycles, inv_thr, cut_cycles,
                 t = c[col] * ratio - m  # Eq. 3.24: scaled reference minus wrapped phase
                 kk = np.rint(t)
                 e = abs(t - kk) * inv
-                if e > res[col]:
-                    res[col] = e
+                res[col] = e if e > res[col] else res[col]
                 c[col] = m + kk
                 k[col] = kk
         for col in range(W):
             cc = c[col]
+            nan_c = np.isnan(cc)
             out_phase[r, col] = cc * _TWO_PI
-            if np.isnan(cc):
-                out_ambiguous[r, col] = True
-                out_order[r, col] = 0
-            else:
-                out_ambiguous[r, col] = res[col] > 1.0
-                out_order[r, col] = np.int32(k[col])
+            out_ambiguous[r, col] = nan_c | (res[col] > 1.0)
+            out_order[r, col] = np.int32(0.0 if nan_c else k[col])
 
 
 # --------------------------------------------------------------------------- atan2
@@ -110,7 +111,7 @@ _PI_4 = float(np.pi / 4.0)
 (_C0, _C1, _C2, _C3, _C4, _C5, _C6, _C7, _C8, _C9, _C10) = _ATAN_C
 
 
-@njit(inline="always", cache=True)
+@njit(inline="always", nogil=True, cache=True)
 def atan2_poly(y, x):  # pragma: no cover - compiled
     """``atan2(y, x)`` in (-pi, pi] without a libm call (branch-free selects, vectorisable).
 
@@ -147,7 +148,7 @@ def atan2_poly(y, x):  # pragma: no cover - compiled
     return a if s >= 0.0 else s
 
 
-@njit(parallel=True, cache=True)
+@njit(parallel=True, nogil=True, cache=True, error_model="numpy")
 def phase_kernel(stack, weights, out_phase, out_mod, out_bg):  # pragma: no cover - compiled
     """N-step phase in one pass over the stack, see :func:`fringescan.processing.phase`.
 
@@ -155,14 +156,34 @@ def phase_kernel(stack, weights, out_phase, out_mod, out_bg):  # pragma: no cove
     ``(b sin Omega, b cos Omega, a)``; writes ``Omega`` (``atan2_poly``, -0
     mapped to +0), ``b = hypot`` and ``a`` into the (H, W) float64 outputs.
     Rows in parallel; per row the n frames are streamed once into three
-    accumulators, so each input byte is read once.
+    accumulators, four frames a sweep: one frame a sweep loads and stores the
+    three accumulators per frame (48 bytes a pixel a frame through L1), which
+    made 16 uint16 frames compute-bound at 3.8x their memory floor.
     """
     n, H, W = stack.shape
     for r in prange(H):
         s = np.zeros(W)
         c = np.zeros(W)
         a = np.zeros(W)
-        for k in range(n):
+        k = 0
+        while k + 4 <= n:
+            s0, s1, s2, s3 = weights[0, k], weights[0, k + 1], weights[0, k + 2], weights[0, k + 3]
+            c0, c1, c2, c3 = weights[1, k], weights[1, k + 1], weights[1, k + 2], weights[1, k + 3]
+            a0, a1, a2, a3 = weights[2, k], weights[2, k + 1], weights[2, k + 2], weights[2, k + 3]
+            r0 = stack[k, r]
+            r1 = stack[k + 1, r]
+            r2 = stack[k + 2, r]
+            r3 = stack[k + 3, r]
+            for col in range(W):
+                v0 = np.float64(r0[col])
+                v1 = np.float64(r1[col])
+                v2 = np.float64(r2[col])
+                v3 = np.float64(r3[col])
+                s[col] += (s0 * v0 + s1 * v1) + (s2 * v2 + s3 * v3)
+                c[col] += (c0 * v0 + c1 * v1) + (c2 * v2 + c3 * v3)
+                a[col] += (a0 * v0 + a1 * v1) + (a2 * v2 + a3 * v3)
+            k += 4
+        while k < n:
             w0 = weights[0, k]
             w1 = weights[1, k]
             w2 = weights[2, k]
@@ -172,6 +193,7 @@ def phase_kernel(stack, weights, out_phase, out_mod, out_bg):  # pragma: no cove
                 s[col] += w0 * v
                 c[col] += w1 * v
                 a[col] += w2 * v
+            k += 1
         for col in range(W):
             sv = s[col] + 0.0
             cv = c[col]
@@ -190,7 +212,7 @@ _INV_PIO2 = 2.0 / np.pi
 SINCOS_POLY_MAX = 1.0e5
 
 
-@njit(inline="always", cache=True)
+@njit(inline="always", nogil=True, cache=True)
 def sincos_poly(x):  # pragma: no cover - compiled
     """``(sin x, cos x)`` for ``|x| <= SINCOS_POLY_MAX`` without a libm call (vectorisable).
 
@@ -232,7 +254,7 @@ def sincos_poly(x):  # pragma: no cover - compiled
 
 # "contract" lets LLVM fuse a * b + c into one FMA (one rounding instead of two: never less
 # accurate) and nothing else: NaN and inf keep their IEEE meaning, unlike full fastmath.
-@njit(parallel=True, cache=True, fastmath={"contract"})
+@njit(parallel=True, nogil=True, cache=True, fastmath={"contract"})
 def residual_kernel(stack, cos_a, sin_a, phase, mod, bg, out):  # pragma: no cover - compiled
     """``out = sum_k (I_k - a - b cos(phi + alpha_k))^2`` in one pass over the stack.
 
@@ -260,24 +282,40 @@ def residual_kernel(stack, cos_a, sin_a, phase, mod, bg, out):  # pragma: no cov
                 b = mod[r, col]
                 bc[col] = b * np.cos(phase[r, col])
                 bs[col] = b * np.sin(phase[r, col])
-        ck = cos_a[0]
-        sk = sin_a[0]
-        row = stack[0, r]
+        bgr = bg[r]
         for col in range(W):
-            e = np.float64(row[col]) - bg[r, col] - bc[col] * ck + bs[col] * sk
-            acc[col] = e * e
-        for k in range(1, n):
+            acc[col] = 0.0
+        k = 0
+        while k + 4 <= n:  # four frames a sweep over the accumulator (see phase_kernel)
+            c0, c1, c2, c3 = cos_a[k], cos_a[k + 1], cos_a[k + 2], cos_a[k + 3]
+            s0, s1, s2, s3 = sin_a[k], sin_a[k + 1], sin_a[k + 2], sin_a[k + 3]
+            r0 = stack[k, r]
+            r1 = stack[k + 1, r]
+            r2 = stack[k + 2, r]
+            r3 = stack[k + 3, r]
+            for col in range(W):
+                g = bgr[col]
+                x = bc[col]
+                y = bs[col]
+                e0 = np.float64(r0[col]) - g - x * c0 + y * s0
+                e1 = np.float64(r1[col]) - g - x * c1 + y * s1
+                e2 = np.float64(r2[col]) - g - x * c2 + y * s2
+                e3 = np.float64(r3[col]) - g - x * c3 + y * s3
+                acc[col] += (e0 * e0 + e1 * e1) + (e2 * e2 + e3 * e3)
+            k += 4
+        while k < n:
             ck = cos_a[k]
             sk = sin_a[k]
             row = stack[k, r]
             for col in range(W):
-                e = np.float64(row[col]) - bg[r, col] - bc[col] * ck + bs[col] * sk
+                e = np.float64(row[col]) - bgr[col] - bc[col] * ck + bs[col] * sk
                 acc[col] += e * e
+            k += 1
         for col in range(W):
             out[r, col] = acc[col]
 
 
-@njit(parallel=True, cache=True)
+@njit(parallel=True, nogil=True, cache=True)
 def clip_flags_kernel(stack, high, low, use_high, use_low, out):  # pragma: no cover - compiled
     """``out[r, c]`` True where any frame is ``>= high`` (if ``use_high``) or ``<= low``.
 
@@ -297,7 +335,7 @@ def clip_flags_kernel(stack, high, low, use_high, use_low, out):  # pragma: no c
 
 
 # --------------------------------------------------------------------------- organised clouds
-@njit(inline="always", cache=True)
+@njit(inline="always", nogil=True, cache=True)
 def _deinterleave(p, v, dst):  # pragma: no cover - compiled
     """Row ``v`` of an (H, W, 3) cloud into ``dst`` (3, W): x, y, z each contiguous."""
     row = p[v]
@@ -307,7 +345,7 @@ def _deinterleave(p, v, dst):  # pragma: no cover - compiled
         dst[2, u] = row[u, 2]
 
 
-@njit(parallel=True, cache=True, fastmath={"contract"})
+@njit(parallel=True, nogil=True, cache=True, fastmath={"contract"}, error_model="numpy")
 def normals_kernel(p, out):  # pragma: no cover - compiled
     """Central-difference normals of an organised cloud, see ``geometry.organized_normals``.
 
@@ -376,7 +414,7 @@ def normals_kernel(p, out):  # pragma: no cover - compiled
                 o[u, 2] = res[2, u]
 
 
-@njit(parallel=True, cache=True)
+@njit(parallel=True, nogil=True, cache=True)
 def neighbour_distances_kernel(p, dh, dv):  # pragma: no cover - compiled
     """4-neighbour distances: ``dh`` (H, W-1) along rows, ``dv`` (H-1, W); NaN if one is missing."""
     H, W, _ = p.shape
@@ -394,48 +432,223 @@ def neighbour_distances_kernel(p, dh, dv):  # pragma: no cover - compiled
                 dv[v, u] = np.sqrt(x * x + y * y + z * z)
 
 
-@njit(parallel=True, cache=True)
-def clean_kernel(p, dh, dv, max_jump, cos_max, keep, normals):  # pragma: no cover - compiled
-    """Jump and grazing test of ``geometry.discontinuity_mask`` from the precomputed parts.
+# --------------------------------------------------------------------------- exact selection
+#: Largest finite float64: the upper end of a bracket that holds every finite value.
+FLOAT64_MAX = float(np.finfo(np.float64).max)
 
-    ``keep[v, u]`` is True where the point is finite, no 4-neighbour distance
-    exceeds ``max_jump`` (NaN distances are no jump) and the angle between the
-    ``normals`` (NaN: not judged) and the ray to the camera is at most the one
-    whose cosine is ``cos_max``.
+
+@njit(inline="always", nogil=True, cache=True)
+def _bracket_count(x, c, r):  # pragma: no cover - compiled
+    """``(finite, finite below the bracket, in the bracket)`` counts of ``x``, vectorised.
+
+    The bracket is ``{q : |fl(q - c)| <= r}`` (``c``, ``r`` finite): ``fl(q - c)`` is
+    monotonic in ``q``, so this is an interval of float64 values, and the values
+    below it are exactly those with ``fl(q - c) < -r``; no non-finite value is in
+    it. One comparison, not two: LLVM turns ``lo <= q and q <= hi`` into two
+    branches, one taken at random on a sample's middle (10x slower). Products of
+    0/1 integers keep the counting loop branch-free.
+    """
+    n_fin = 0
+    n_lo = 0
+    n_in = 0
+    for i in range(x.shape[0]):
+        q = x[i]
+        t = q - c
+        fin = np.int64(abs(q) <= FLOAT64_MAX)
+        n_fin += fin
+        n_lo += np.int64(t < -r) * fin
+        n_in += np.int64(abs(t) <= r)
+    return n_fin, n_lo, n_in
+
+
+@njit(inline="always", nogil=True, cache=True)
+def _bracket_compact(x, c, r, buf, pos):  # pragma: no cover - compiled
+    """Append the values of ``x`` in the bracket of :func:`_bracket_count` to ``buf``.
+
+    Starts at ``pos`` and returns the new end. One well-predicted branch: the
+    values in a bracket around the middle are a few per cent, in runs on a cloud.
+    """
+    for i in range(x.shape[0]):
+        q = x[i]
+        if abs(q - c) <= r:
+            buf[pos] = q
+            pos += 1
+    return pos
+
+
+@njit(parallel=True, nogil=True, cache=True)
+def bracket_gather_kernel(x, c, r, nblocks, counts, buf):  # pragma: no cover - compiled
+    """One pass of the exact selection over a 1-D float64 array ``x``.
+
+    Block ``b`` (of ``nblocks`` equal slices of ``x``) writes ``counts[b] =
+    (finite values, finite values below the bracket, values in it)`` (the bracket
+    ``|q - c| <= r`` of :func:`_bracket_count`) and copies the values in the bracket
+    to ``buf`` from its slice's own start (``buf`` as long as ``x``; only the
+    written part is touched). Chunks of 2048 are counted first (vectorised) and
+    compacted only when they hold a value of the bracket.
+    """
+    m = x.shape[0]
+    for b in prange(nblocks):
+        i0 = b * m // nblocks
+        i1 = (b + 1) * m // nblocks
+        n_fin = 0
+        n_lo = 0
+        pos = i0
+        for j in range(i0, i1, 2048):
+            xs = x[j:min(j + 2048, i1)]
+            f, lw, h = _bracket_count(xs, c, r)
+            n_fin += f
+            n_lo += lw
+            if h > 0:
+                pos = _bracket_compact(xs, c, r, buf, pos)
+        counts[b, 0] = n_fin
+        counts[b, 1] = n_lo
+        counts[b, 2] = pos - i0
+
+
+@njit(inline="always", nogil=True, cache=True)
+def _sq_lengths(a, b, out, shift):  # pragma: no cover - compiled
+    """``out[u] = |a[:, u + shift] - b[:, u]|^2`` of two de-interleaved (3, W) rows.
+
+    Written ``x*x + y*y + z*z`` left to right with no fused multiply-add, as
+    ``np.linalg.norm(..., axis=-1) ** 2`` rounds it, so ``sqrt(out)`` is bit for bit
+    the distance of the float64 reference.
+    """
+    for u in range(out.shape[0]):
+        x = a[0, u + shift] - b[0, u]
+        y = a[1, u + shift] - b[1, u]
+        z = a[2, u + shift] - b[2, u]
+        out[u] = x * x + y * y + z * z
+
+
+@njit(parallel=True, nogil=True, cache=True)
+def jump_bracket_kernel(p, c, r, nblocks, counts, buf):  # pragma: no cover - compiled
+    """:func:`bracket_gather_kernel` over the squared 4-neighbour distances of a cloud.
+
+    The squared distances of pixel row ``v`` to its right (W-1) and lower (W)
+    neighbours are computed from ``p`` (H, W, 3) float64 (rows de-interleaved so the
+    arithmetic vectorises) and never stored: block ``b`` of rows writes ``counts[b]``
+    as :func:`bracket_gather_kernel` and gathers its values in the bracket into
+    ``buf`` (length ``H * 2W``) from offset ``v0 * 2W``; a row is compacted only
+    when it holds a value of the bracket. The median of the distances
+    is the square root of the median of these (the square root is monotonic).
     """
     H, W, _ = p.shape
-    for v in prange(H):
-        for u in range(W):
-            x = p[v, u, 0]
-            y = p[v, u, 1]
-            z = p[v, u, 2]
-            ok = np.isfinite(x) and np.isfinite(y) and np.isfinite(z)
-            if ok and u > 0 and dh[v, u - 1] > max_jump:
-                ok = False
-            if ok and u + 1 < W and dh[v, u] > max_jump:
-                ok = False
-            if ok and v > 0 and dv[v - 1, u] > max_jump:
-                ok = False
-            if ok and v + 1 < H and dv[v, u] > max_jump:
-                ok = False
-            if ok:
-                nx = normals[v, u, 0]
-                ny = normals[v, u, 1]
-                nz = normals[v, u, 2]
-                dist = np.sqrt(x * x + y * y + z * z)
-                cos_a = -(nx * x + ny * y + nz * z) / dist
-                if cos_a < cos_max:  # NaN (no normal, or the origin itself) is not grazing
-                    ok = False
-            keep[v, u] = ok
+    for bi in prange(nblocks):
+        v0 = bi * H // nblocks
+        v1 = (bi + 1) * H // nblocks
+        ring = np.empty((2, 3, W))
+        q = np.empty(2 * W)
+        n_fin = 0
+        n_lo = 0
+        pos = v0 * 2 * W
+        start = pos
+        if v0 < v1:
+            _deinterleave(p, v0, ring[v0 % 2])
+        for v in range(v0, v1):
+            row = ring[v % 2]
+            m = W - 1
+            _sq_lengths(row, row, q[:W - 1], 1)
+            if v + 1 < H:
+                nxt = ring[(v + 1) % 2]
+                _deinterleave(p, v + 1, nxt)
+                _sq_lengths(nxt, row, q[W - 1:2 * W - 1], 0)
+                m = 2 * W - 1
+            f, lw, h = _bracket_count(q[:m], c, r)
+            n_fin += f
+            n_lo += lw
+            if h > 0:
+                pos = _bracket_compact(q[:m], c, r, buf, pos)
+        counts[bi, 0] = n_fin
+        counts[bi, 1] = n_lo
+        counts[bi, 2] = pos - start
+
+
+@njit(parallel=True, nogil=True, cache=True)
+def clean_kernel(p, q_jump, cos_max, keep):  # pragma: no cover - compiled
+    """Jump and grazing test of ``geometry.discontinuity_mask`` in one pass over ``p``.
+
+    ``keep[v, u]`` is True where the point is finite, no squared 4-neighbour
+    distance reaches ``q_jump`` (the smallest square whose root exceeds the jump
+    threshold: ``sqrt(q) > t`` exactly when ``q >= q_jump``; NaN distances are no
+    jump) and the angle between the central-difference normal (as
+    :func:`normals_kernel` forms it; none at the border or beside a missing
+    neighbour: not judged) and the ray to the camera is at most the one whose
+    cosine is ``cos_max``. Rows are de-interleaved into a ring of three, as in
+    :func:`normals_kernel`, the distances and normals are never stored, and the
+    per-pixel loops have no branch (missing neighbours are NaN rows and columns).
+    """
+    H, W, _ = p.shape
+    nan = np.nan
+    cos2 = cos_max * cos_max
+    nblocks = min(H, 64)
+    for bi in prange(nblocks):
+        v0 = bi * H // nblocks
+        v1 = (bi + 1) * H // nblocks
+        ring = np.empty((3, 3, W))
+        qh = np.empty(W + 1)  # qh[u]: squared distance of pixels u - 1 and u; NaN off the row
+        qh[0] = nan
+        qh[W] = nan
+        qv = np.empty((2, W))  # squared distance to the row below, of rows v - 1 and v
+        none = np.full(W, nan)  # the distance to a row outside the image
+        graze = np.empty(W)  # (c . X)^2 - cos_max^2 |c|^2 |X|^2: < 0 is grazing; NaN: no normal
+        _deinterleave(p, v0, ring[v0 % 3])
+        if v0 > 0:
+            _deinterleave(p, v0 - 1, ring[(v0 - 1) % 3])
+            _sq_lengths(ring[v0 % 3], ring[(v0 - 1) % 3], qv[(v0 - 1) % 2], 0)
+        for v in range(v0, v1):
+            row = ring[v % 3]
+            up = ring[(v - 1) % 3]
+            down = ring[(v + 1) % 3]
+            qup = qv[(v - 1) % 2] if v > 0 else none
+            qdown = none
+            if v + 1 < H:
+                qdown = qv[v % 2]
+                _deinterleave(p, v + 1, down)
+                _sq_lengths(down, row, qdown, 0)
+            _sq_lengths(row, row, qh[1:W], 1)
+            for u in range(W):
+                graze[u] = nan
+            if 0 < v < H - 1:
+                for u in range(1, W - 1):
+                    ax = row[0, u + 1] - row[0, u - 1]
+                    ay = row[1, u + 1] - row[1, u - 1]
+                    az = row[2, u + 1] - row[2, u - 1]
+                    bx = down[0, u] - up[0, u]
+                    by = down[1, u] - up[1, u]
+                    bz = down[2, u] - up[2, u]
+                    cx = ay * bz - az * by
+                    cy = az * bx - ax * bz
+                    cz = ax * by - ay * bx
+                    nn2 = cx * cx + cy * cy + cz * cz
+                    x = row[0, u]
+                    y = row[1, u]
+                    z = row[2, u]
+                    # The normal turned to the camera makes cos = |c . X| / (|c| |X|) with
+                    # the ray back to it; grazing when cos < cos_max, i.e. (c . X)^2 <
+                    # cos_max^2 |c|^2 |X|^2: no square root or division (the reference
+                    # takes two of each; the decisions differ only within a few ulp of
+                    # the limit angle). |c|^2 in (0, inf): a normal exists.
+                    cd = cx * x + cy * y + cz * z
+                    g2 = cd * cd - cos2 * (nn2 * (x * x + y * y + z * z))
+                    ok = (nn2 > 0.0) & (nn2 < np.inf)
+                    graze[u] = g2 if ok else nan
+            kv = keep[v]
+            for u in range(W):
+                fin = ((abs(row[0, u]) <= FLOAT64_MAX) & (abs(row[1, u]) <= FLOAT64_MAX)
+                       & (abs(row[2, u]) <= FLOAT64_MAX))
+                jump = ((qh[u] >= q_jump) | (qh[u + 1] >= q_jump) | (qup[u] >= q_jump)
+                        | (qdown[u] >= q_jump))
+                kv[u] = fin & (not jump) & (not graze[u] < 0.0)
 
 
 # --------------------------------------------------------------------------- triangulation
-@njit(parallel=True, cache=True)
+@njit(parallel=True, nogil=True, cache=True, error_model="numpy")
 def ray_plane_kernel(rays, coord, o_w, o_p, R, plane, k, parallel_cos,
                      out, valid):  # pragma: no cover - compiled
     """Camera ray / projector plane intersection per pixel, see ``geometry.triangulate``.
 
-    ``rays`` (M, 3) unit world directions, ``coord`` (M,) projector coordinate
+    ``rays`` (3, M) unit world directions (planar), ``coord`` (M,) projector coordinate
     (NaN: skipped), ``o_w`` the camera centre, ``o_p = R o_w + t``, ``R`` (3, 3)
     world -> projector; ``plane = (fx, skew, cx, fy, cy)``; ``k`` 0 for a
     column (normal ``(fx, skew, cx - u)``), 1 for a row (``(0, fy, cy - v)``).
@@ -444,39 +657,43 @@ def ray_plane_kernel(rays, coord, o_w, o_p, R, plane, k, parallel_cos,
     projector; elsewhere NaN and False.
     """
     m = coord.shape[0]
-    for i in prange(m):
-        out[i, 0] = np.nan
-        out[i, 1] = np.nan
-        out[i, 2] = np.nan
-        valid[i] = False
-        c = coord[i]
-        if not np.isfinite(c):
-            continue
-        dx = rays[i, 0]
-        dy = rays[i, 1]
-        dz = rays[i, 2]
-        px = R[0, 0] * dx + R[0, 1] * dy + R[0, 2] * dz
-        py = R[1, 0] * dx + R[1, 1] * dy + R[1, 2] * dz
-        pz = R[2, 0] * dx + R[2, 1] * dy + R[2, 2] * dz
-        if k == 0:
-            nx = plane[0]
-            ny = plane[1]
-            nz = plane[2] - c
-        else:
-            nx = 0.0
-            ny = plane[3]
-            nz = plane[4] - c
-        denom = nx * px + ny * py + nz * pz
-        num = nx * o_p[0] + ny * o_p[1] + nz * o_p[2]
-        n_norm = np.sqrt(nx * nx + ny * ny + nz * nz)
-        if not abs(denom) > parallel_cos * n_norm:
-            continue
-        s = -num / denom
-        if not (np.isfinite(s) and s > 0.0):
-            continue
-        if not o_p[2] + s * pz > 0.0:  # the plane's half behind the projector is never lit
-            continue
-        out[i, 0] = o_w[0] + s * dx
-        out[i, 1] = o_w[1] + s * dy
-        out[i, 2] = o_w[2] + s * dz
-        valid[i] = True
+    nan = np.nan
+    nblocks = max(1, min(64, m // 1024))
+    nx0 = plane[0] if k == 0 else 0.0
+    ny0 = plane[1] if k == 0 else plane[3]
+    nz0 = plane[2] if k == 0 else plane[4]
+    # Chunks of 256 pixels: the planar rays read by vector loads, the arithmetic
+    # branch-free (selects, NaN where invalid) so it vectorises, the points interleaved
+    # into the output after. The former per-pixel loop with early exits ran scalar (square
+    # root and division per pixel) at 2.7x its memory floor.
+    for b in prange(nblocks):
+        i0 = b * m // nblocks
+        i1 = (b + 1) * m // nblocks
+        res = np.empty((3, 256))
+        for j0 in range(i0, i1, 256):
+            n = min(256, i1 - j0)
+            for j in range(n):
+                c = coord[j0 + j]
+                dx = rays[0, j0 + j]
+                dy = rays[1, j0 + j]
+                dz = rays[2, j0 + j]
+                px = R[0, 0] * dx + R[0, 1] * dy + R[0, 2] * dz
+                py = R[1, 0] * dx + R[1, 1] * dy + R[1, 2] * dz
+                pz = R[2, 0] * dx + R[2, 1] * dy + R[2, 2] * dz
+                nz = nz0 - c
+                denom = nx0 * px + ny0 * py + nz * pz
+                num = nx0 * o_p[0] + ny0 * o_p[1] + nz * o_p[2]
+                n_norm = np.sqrt(nx0 * nx0 + ny0 * ny0 + nz * nz)
+                s = -num / denom
+                # c finite; the ray not parallel to the plane; in front of the camera and
+                # of the projector (the plane's half behind the projector is never lit)
+                ok = ((abs(c) <= FLOAT64_MAX) & (abs(denom) > parallel_cos * n_norm)
+                      & (abs(s) <= FLOAT64_MAX) & (s > 0.0) & (o_p[2] + s * pz > 0.0))
+                res[0, j] = o_w[0] + s * dx if ok else nan
+                res[1, j] = o_w[1] + s * dy if ok else nan
+                res[2, j] = o_w[2] + s * dz if ok else nan
+                valid[j0 + j] = ok
+            for j in range(n):
+                out[j0 + j, 0] = res[0, j]
+                out[j0 + j, 1] = res[1, j]
+                out[j0 + j, 2] = res[2, j]

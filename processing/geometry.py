@@ -11,6 +11,7 @@ pixel centres at integer coordinates, NaN marks invalid points.
 
 from __future__ import annotations
 
+import math
 from typing import NamedTuple
 
 import numpy as np
@@ -21,6 +22,7 @@ __all__ = [
     "TriangulationResult",
     "depth_map",
     "discontinuity_mask",
+    "finite_median",
     "height_from_phase",
     "organized_normals",
     "points_to_cloud",
@@ -143,13 +145,17 @@ _RAY_CACHE_SIZE = 2  # a camera and its reference view; 31 MB each at 1.3 MP
 
 
 def _pixel_rays(camera: PinholeModel) -> np.ndarray:
-    """Read-only ``(H*W, 3)`` world rays of every pixel centre, cached per camera model."""
+    """Read-only ``(3, H*W)`` world rays of every pixel centre, cached per camera model.
+
+    Planar (x, y and z each contiguous), so the compiled triangulation reads them with
+    vector loads instead of de-interleaving every ray.
+    """
     key = b"".join(np.ascontiguousarray(a, dtype=np.float64).tobytes()
                    for a in (camera.K, camera.dist, camera.R, camera.t,
                              np.asarray(camera.size, dtype=np.float64)))
     rays = _RAY_CACHE.get(key)
     if rays is None:
-        rays = np.ascontiguousarray(camera.rays(camera.pixel_grid()).reshape(-1, 3))
+        rays = np.ascontiguousarray(camera.rays(camera.pixel_grid()).reshape(-1, 3).T)
         rays.setflags(write=False)  # shared between calls: nobody may change it
         while len(_RAY_CACHE) >= _RAY_CACHE_SIZE:
             _RAY_CACHE.pop(next(iter(_RAY_CACHE)))
@@ -543,6 +549,16 @@ def discontinuity_mask(points: np.ndarray, *, max_jump_mm: float | None = None,
     phase errors (thesis 5.x, shadowing in 2.1); this is the usual cleaning
     before meshing.
 
+    Two compiled passes over the cloud, nothing of image size stored between
+    them: the default threshold's median is selected exactly (the square root of
+    the median squared distance; :func:`finite_median`'s bracket, taken from the
+    distances of every 64th row, then the values inside it partitioned), and the
+    second pass makes the jump test on squared distances against the smallest
+    square whose root exceeds the threshold (so it decides exactly as the
+    distances would) and the grazing test as ``(n . X)^2 < cos^2 |n|^2 |X|^2``
+    on the unnormalised central-difference normal (no root or division; it
+    differs from comparing the angle only within a few ulp of the limit).
+
     Examples
     --------
     >>> v, u = np.mgrid[0:4, 0:6].astype(float)
@@ -551,7 +567,7 @@ def discontinuity_mask(points: np.ndarray, *, max_jump_mm: float | None = None,
     >>> discontinuity_mask(pts)[0].tolist()
     [True, True, False, False, True, True]
     """
-    from fringescan.processing._kernels import clean_kernel, neighbour_distances_kernel
+    from fringescan.processing._kernels import clean_kernel, jump_bracket_kernel
 
     p = np.ascontiguousarray(_check_organised(points))
     if not (0 < max_angle_deg <= 90):
@@ -559,27 +575,142 @@ def discontinuity_mask(points: np.ndarray, *, max_jump_mm: float | None = None,
     if max_jump_mm is not None and (not np.isfinite(max_jump_mm) or max_jump_mm <= 0):
         raise ValueError(f"max_jump_mm must be finite and positive, got {max_jump_mm!r}")
     height, width = p.shape[:2]
-    # Image operations in compiled passes: distances to the right and lower neighbour
-    # (NaN if either is missing), then the jump and grazing tests per pixel.
-    dh = np.empty((height, max(width - 1, 0)))
-    dv = np.empty((max(height - 1, 0), width))
-    neighbour_distances_kernel(p, dh, dv)
     if max_jump_mm is None:
-        # The median of the finite distances by one in-place partition of one copy: NaN and
-        # inf sort after every finite value, so order statistics below n_ok are finite.
-        all_d = np.concatenate([dh.ravel(), dv.ravel()])
-        n_ok = all_d.size - int(np.count_nonzero(~np.isfinite(all_d)))
-        if n_ok == 0:
+        # The median of the finite neighbour distances, exactly: the square root of the
+        # median of their squares (monotonic), selected without storing them.
+        nblocks = min(height, 64)
+
+        def gather(c: float, r: float) -> tuple[int, int, np.ndarray]:
+            counts = np.empty((nblocks, 3), dtype=np.int64)
+            buf = np.empty(height * 2 * width)
+            jump_bracket_kernel(p, c, r, nblocks, counts, buf)
+            return _gathered(counts, buf, [b * height // nblocks * 2 * width
+                                           for b in range(nblocks)])
+
+        # The bracket's sample: the distances of every step-th row (a 64th of them).
+        step = max(1, height // 64)
+        dr = np.diff(p[::step], axis=1)
+        dc = p[step // 2 + 1::step] - p[step // 2:height - 1:step][:p[step // 2 + 1::step].shape[0]]
+        sample = np.concatenate([(dr[..., 0] ** 2 + dr[..., 1] ** 2 + dr[..., 2] ** 2).ravel(),
+                                 (dc[..., 0] ** 2 + dc[..., 1] ** 2 + dc[..., 2] ** 2).ravel()])
+        order = _select_middle(sample, gather)
+        if order is None:  # no two neighbours are both valid: nothing to compare with
             return np.all(np.isfinite(p), axis=-1)
-        i = (n_ok - 1) // 2
-        all_d.partition([i, i + 1] if n_ok % 2 == 0 else i)
-        med = float(all_d[i]) if n_ok % 2 else 0.5 * (float(all_d[i]) + float(all_d[i + 1]))
+        a, b = order
+        med = math.sqrt(a) if a == b else 0.5 * (math.sqrt(a) + math.sqrt(b))
         max_jump_mm = 5.0 * med
-    n = organized_normals(p)
     keep = np.empty((height, width), dtype=bool)
-    clean_kernel(p, dh, dv, float(max_jump_mm), float(np.cos(np.deg2rad(max_angle_deg))),
-                 keep, n)
+    clean_kernel(p, _square_threshold(float(max_jump_mm)),
+                 float(np.cos(np.deg2rad(max_angle_deg))), keep)
     return keep
+
+
+def _square_threshold(t: float) -> float:
+    """The smallest float64 ``q`` with ``sqrt(q) > t``: ``sqrt(q) > t`` iff ``q >= it``.
+
+    Lets a kernel compare squared distances with the threshold of the distances
+    and decide exactly as comparing their (correctly rounded) square roots would.
+    """
+    q = t * t
+    while q > 0.0 and math.sqrt(float(np.nextafter(q, 0.0))) > t:
+        q = float(np.nextafter(q, 0.0))
+    while not math.sqrt(q) > t:
+        q = float(np.nextafter(q, np.inf))
+    return q
+
+
+def _gathered(counts: np.ndarray, buf: np.ndarray,
+              starts: list[int]) -> tuple[int, int, np.ndarray]:
+    """Totals of a bracket pass and its gathered values, joined from the blocks' slices."""
+    parts = [buf[s:s + int(c)] for s, c in zip(starts, counts[:, 2], strict=True)]
+    vals = np.concatenate(parts) if parts else np.empty(0)
+    return int(counts[:, 0].sum()), int(counts[:, 1].sum()), vals
+
+
+def _select_middle(sample: np.ndarray, gather) -> tuple[float, float] | None:
+    """The middle order statistics of the finite values, exactly (Floyd-Rivest).
+
+    ``gather(c, r)`` makes one parallel pass over all values and returns the count of
+    finite values, the count of finite values below the bracket ``|q - c| <= r`` and
+    the values in it (``_kernels._bracket_count``: an exact interval of float64
+    values). The bracket is taken around the middle of ``sample`` (a subset) wide enough
+    to hold the true middle in practice; the counts prove whether it does, and when
+    not, a second pass gathers every finite value. Returns ``(a, b)``, the ``(n-1)//2``
+    -th and ``n//2``-th smallest of the ``n`` finite values (equal for odd ``n``), so
+    the median is ``a`` or ``(a + b) / 2``, as :func:`numpy.median` takes it; None
+    when there is no finite value.
+    """
+    from fringescan.processing._kernels import FLOAT64_MAX
+
+    s = sample[np.isfinite(sample)]
+    m = s.size
+    got = None
+    if m >= 64:
+        delta = m // 64 + 16  # 1.6 % of the values either side of the sample's middle
+        j0, j1 = max(0, m // 2 - delta), min(m - 1, m // 2 + delta)
+        part = np.partition(s, [j0, j1])
+        lo, hi = float(part[j0]), float(part[j1])
+        c, r = lo + 0.5 * (hi - lo), 0.5 * (hi - lo)
+        if math.isfinite(c) and math.isfinite(r):
+            n_fin, n_lo, vals = gather(c, r)
+            i, j = (n_fin - 1) // 2, n_fin // 2
+            if n_fin and n_lo <= i and j < n_lo + vals.size:
+                got = (n_fin, n_lo, vals)
+    if got is None:
+        n_fin, n_lo, vals = gather(0.0, FLOAT64_MAX)  # every finite value
+        if n_fin == 0:
+            return None
+        got = (n_fin, n_lo, vals)
+    n_fin, n_lo, vals = got
+    i, j = (n_fin - 1) // 2 - n_lo, n_fin // 2 - n_lo
+    vals.partition([i, j] if j != i else i)
+    return float(vals[i]), float(vals[j])
+
+
+def finite_median(values: np.ndarray) -> float:
+    """Median of the finite values of an array, exactly as ``np.median`` of them.
+
+    Parameters
+    ----------
+    values : array_like
+        Any shape, converted to float64; NaN and +-inf are left out.
+
+    Returns
+    -------
+    float
+        ``np.median(values[np.isfinite(values)])``, bit for bit; NaN when no value
+        is finite.
+
+    Notes
+    -----
+    A selection, not a sort: one parallel compiled pass counts the values below a
+    bracket taken from a subsample and gathers those inside it (about 3 % of
+    them), then ``np.partition`` of the gathered values; when the counts show
+    that the middle lies outside the bracket, a second pass gathers every finite
+    value (still exact). ``np.partition`` of the whole array is one thread.
+
+    Examples
+    --------
+    >>> finite_median(np.array([3.0, np.nan, 1.0, 2.0, np.inf, 10.0]))
+    2.5
+    """
+    from fringescan.processing._kernels import bracket_gather_kernel
+
+    x = np.ascontiguousarray(np.asarray(values, dtype=np.float64).ravel())
+    nblocks = max(1, min(64, x.size // 4096))
+    starts = [b * x.size // nblocks for b in range(nblocks)]
+
+    def gather(c: float, r: float) -> tuple[int, int, np.ndarray]:
+        counts = np.empty((nblocks, 3), dtype=np.int64)
+        buf = np.empty(x.size)
+        bracket_gather_kernel(x, c, r, nblocks, counts, buf)
+        return _gathered(counts, buf, starts)
+
+    order = _select_middle(x[::max(1, x.size // 65536)], gather)
+    if order is None:
+        return float("nan")
+    a, b = order
+    return a if a == b else 0.5 * (a + b)
 
 
 def points_to_cloud(points: np.ndarray, valid: np.ndarray | None = None,

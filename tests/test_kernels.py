@@ -18,6 +18,7 @@ from fringescan.processing.camera import PinholeModel, look_at
 from fringescan.processing.geometry import (
     _triangulate_flat,
     discontinuity_mask,
+    finite_median,
     organized_normals,
     triangulate,
 )
@@ -439,3 +440,189 @@ def test_clipped_pixels_equals_the_boolean_stack_reference(dtype):
     assert np.array_equal(got, expected)
     with pytest.raises(ValueError, match=r"stack \(n, H, W\)"):
         clipped_pixels(stack[0], 4000)
+
+
+# ----------------------------------------------------------------------- exact selection
+def _finite_ref(x):
+    f = x[np.isfinite(x)]
+    return float(np.median(f)) if f.size else float("nan")
+
+
+@pytest.mark.parametrize("n", [1, 2, 7, 64, 1000, 4097, 300_001, 300_002])
+def test_finite_median_is_exactly_numpys_median_of_the_finite_values(n):
+    # Odd and even counts, one block and many (the kernel splits from 4096 * 2 values),
+    # NaN and +-inf left out, negative values, ties: equal bit for bit, not close.
+    rng = np.random.default_rng(n)
+    x = rng.normal(5.0, 3.0, n)
+    x[rng.random(n) < 0.1] = np.nan
+    x[rng.random(n) < 0.01] = np.inf
+    x[rng.random(n) < 0.01] = -np.inf
+    x[rng.random(n) < 0.05] = 5.0  # ties at the middle
+    assert finite_median(x) == _finite_ref(x) or (np.isnan(_finite_ref(x))
+                                                  and np.isnan(finite_median(x)))
+
+
+def test_finite_median_when_the_sample_misses_the_middle():
+    # The bracket comes from every (n // 65536)-th value: make those all huge, so the
+    # bracket holds none of the true middle; the counts must notice and the second
+    # pass (every finite value) still give the exact median.
+    rng = np.random.default_rng(3)
+    n = 2 * 65536 * 3 + 1
+    x = rng.random(n)
+    x[:: n // 65536] = 1e9 + rng.random(x[:: n // 65536].size)
+    assert finite_median(x) == np.median(x)
+    x[::2] = np.nan  # and an even count of finite values
+    assert finite_median(x) == _finite_ref(x)
+
+
+def test_finite_median_degenerate_inputs():
+    assert np.isnan(finite_median(np.array([np.nan, np.inf, -np.inf])))
+    assert np.isnan(finite_median(np.empty(0)))
+    assert finite_median(np.full(10_000, 2.5)) == 2.5
+    assert finite_median(np.array([[1, 2], [3, 4]])) == 2.5  # any shape, integers too
+    big = np.finfo(np.float64).max
+    assert finite_median(np.array([-big, big, 0.0])) == 0.0  # a bracket that overflows
+
+
+def test_square_threshold_decides_as_the_square_root():
+    from fringescan.processing.geometry import _square_threshold
+
+    rng = np.random.default_rng(4)
+    for t in np.concatenate([rng.uniform(0, 10, 200), [1e-300, 1.0, 2.0, 1e150]]):
+        q = _square_threshold(float(t))
+        below = float(np.nextafter(q, 0.0))
+        assert np.sqrt(q) > t and not np.sqrt(below) > t
+
+
+def _rows_unlike_the_sample(h=300, w=257):
+    """A wavy surface with a step, whose sampled rows mislead the bracket of the median.
+
+    ``discontinuity_mask`` samples the distances along every ``h // 64``-th row (here
+    every 4th, from row 0) and those between rows 2 and 3 (mod 4). A 3 mm zigzag in
+    depth along rows 0 mod 4 and rows 3 mod 4 moved 3 mm sideways make every sampled
+    distance long, while more than half of all of them stay short: the sample's
+    middle lies far above the true median (3 mm stays below the 5x median jump).
+    """
+    rng = np.random.default_rng(8)
+    v, u = np.mgrid[0:h, 0:w].astype(float)
+    z = 900 + 10 * np.sin(u / 9) + 5 * np.cos(v / 13) + np.where(u > 200, 80.0, 0.0)
+    p = np.stack([(u - w / 2) * z / 900, (v - h / 2) * z / 900, z], axis=-1)
+    p += rng.normal(0, 0.01, p.shape)
+    p[::4, ::2, 2] += 3.0
+    p[3::4, :, 0] += 3.0
+    p[rng.random((h, w)) < 0.05] = np.nan
+    return p
+
+
+@pytest.mark.parametrize("cloud", ["rough", "large", "sample_misses"])
+def test_discontinuity_mask_default_jump_equals_the_reference_on_larger_clouds(cloud):
+    # The default threshold is 5x the exact median of the neighbour distances: on a cloud
+    # of many row blocks, and on one whose sampled rows mislead the bracket (the second,
+    # full pass), the mask equals the float64 reference pixel for pixel.
+    if cloud == "rough":
+        p = _rough_cloud(seed=5, h=61, w=83)
+    elif cloud == "large":
+        p = _rough_cloud(seed=6, h=400, w=333)
+    else:
+        p = _rows_unlike_the_sample()
+    keep = discontinuity_mask(p)
+    ref = _reference_keep(p, None, 80.0)
+    assert np.array_equal(keep, ref)
+    assert 0.2 < keep.mean() < 0.99
+    if cloud == "sample_misses":  # the bracket's pass and the full one, both exact
+        from fringescan.processing import geometry
+
+        passes = []
+        select = geometry._select_middle
+
+        def counted(sample, gather):
+            return select(sample, lambda c, r: passes.append(r) or gather(c, r))
+
+        geometry._select_middle = counted
+        try:
+            assert np.array_equal(discontinuity_mask(p), ref)
+        finally:
+            geometry._select_middle = select
+        assert len(passes) == 2 and passes[1] == np.finfo(np.float64).max
+
+
+# ----------------------------------------------------------------------- the GIL
+def _dispatchers():
+    from numba.core.registry import CPUDispatcher
+
+    import fringescan.processing._kernels as k
+
+    return {name: f for name, f in vars(k).items() if isinstance(f, CPUDispatcher)}
+
+
+def test_every_kernel_is_compiled_without_the_gil():
+    kernels = _dispatchers()
+    assert len(kernels) >= 14  # the module's kernels and their inline helpers
+    held = sorted(name for name, f in kernels.items() if not f.targetoptions.get("nogil"))
+    assert held == [], f"kernels that hold the GIL: {held}"
+
+
+def _ticks_during(call):
+    """Ticks a pure-Python thread makes while ``call()`` runs in this thread.
+
+    The switch interval is made 10 s, so this thread keeps the GIL until it releases
+    it itself: a kernel that holds the GIL lets the ticker make no tick at all, one
+    that releases it lets it run at once. The ticker yields the GIL on every tick.
+    """
+    import sys
+    import threading
+    import time
+
+    count = [0]
+    stop = threading.Event()
+
+    def ticker():
+        while not stop.is_set():
+            count[0] += 1
+            time.sleep(0)
+
+    old = sys.getswitchinterval()
+    th = threading.Thread(target=ticker, daemon=True)
+    th.start()
+    try:
+        time.sleep(0.05)
+        sys.setswitchinterval(10.0)
+        time.sleep(0.05)  # the ticker's next wait for the GIL takes the new interval
+        before = count[0]
+        call()
+        during = count[0] - before
+    finally:
+        sys.setswitchinterval(old)
+        stop.set()
+        th.join()
+    return during
+
+
+def test_a_kernel_on_a_1_3_mp_stack_lets_a_python_thread_run():
+    from fringescan.processing._kernels import phase_kernel
+
+    rng = np.random.default_rng(0)
+    stack = rng.integers(0, 16384, (16, 1024, 1280)).astype(np.uint16)
+    w = np.ascontiguousarray(rng.normal(size=(3, 16)))
+    out = np.empty((3, 1024, 1280))
+    phase_kernel(stack, w, out[0], out[1], out[2])  # compiled (or loaded) before timing
+
+    @njit
+    def held(x):  # the control: the same kind of loop, compiled holding the GIL
+        s = 0.0
+        for _ in range(3):
+            for i in range(x.size):
+                s += np.sqrt(x.flat[i] + 1.0)
+        return s
+
+    held(stack[:1, :2])
+    assert _ticks_during(lambda: held(stack)) == 0  # the test can fail: a GIL holder
+
+    def three_calls():  # ~30 ms or more: the ticker gets a core even on a loaded machine
+        for _ in range(3):
+            phase_kernel(stack, w, out[0], out[1], out[2])
+
+    assert _ticks_during(three_calls) > 0
+    # numba's parallel launch lets other threads in during the parallel region even
+    # without nogil (measured: 30-120 ticks on one thread), so this shows the property
+    # the window needs; the nogil flag of every dispatcher is checked by the test above.
