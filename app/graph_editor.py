@@ -30,7 +30,7 @@ from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
-from PySide6.QtCore import QPointF, QRectF, Qt, QThread, Signal
+from PySide6.QtCore import QPointF, QRectF, Qt, QThread, QTimer, Signal
 from PySide6.QtGui import (
     QBrush,
     QColor,
@@ -213,6 +213,78 @@ class Worker(QThread):
                              else str(exc), exc)
         else:
             self.succeeded.emit(result)
+
+
+def preload_kernels(pause_s: float = 0.01) -> dict[str, int]:
+    """Load the compiled numba kernels the processing nodes call, one at a time.
+
+    A graph run in the editor is the first processing in the window's process
+    (Process runs in a worker process): its first call of each kernel imports
+    numba and loads the kernel's machine code from numba's disk cache, holding
+    the GIL, which the window then waits for (the stall of a first graph run).
+    Loading them here, ahead of the run, on a thread, with a pause between
+    kernels so the window gets the GIL in between, takes that cost out of the
+    run. Only the signatures numba's disk cache lists for the current source
+    are loaded (a stale or missing cache lists none: the run compiles them, as
+    before); should one fail to load, numba compiles it here instead, which is
+    what the run would have done.
+
+    Returns
+    -------
+    dict
+        ``{"kernels": loaded, "signatures": loaded, "failed": n}``.
+    """
+    import time
+
+    from fringescan.processing import _kernels
+
+    out = {"kernels": 0, "signatures": 0, "failed": 0}
+    for name in sorted(vars(_kernels)):
+        disp = getattr(_kernels, name)
+        cache = getattr(disp, "_cache", None)
+        if cache is None or not hasattr(disp, "compile"):
+            continue
+        try:  # numba's index of what is on disk for this source file (valid stamps only)
+            index = cache._cache_file._load_index()
+        except Exception:  # noqa: BLE001 - any numba-internal trouble: the run compiles
+            continue
+        loaded = 0
+        for key in index:
+            try:
+                disp.compile(key[0])
+                loaded += 1
+            except Exception:  # noqa: BLE001 - a signature numba cannot build: the run
+                out["failed"] += 1  # will raise the same error, with its node named
+            time.sleep(pause_s)
+        out["kernels"] += bool(loaded)
+        out["signatures"] += loaded
+    return out
+
+
+_PRELOAD: dict[str, Any] = {}
+
+
+def start_preloading_kernels() -> None:
+    """Start :func:`preload_kernels` on a daemon thread, once per process."""
+    if _PRELOAD:
+        return
+    _PRELOAD["started"] = True
+
+    def work() -> None:
+        try:
+            _PRELOAD["result"] = preload_kernels()
+        except Exception as exc:  # noqa: BLE001 - a preload is an optimisation only
+            _PRELOAD["error"] = f"{type(exc).__name__}: {exc}"
+
+    th = threading.Thread(target=work, name="preload-kernels", daemon=True)
+    _PRELOAD["thread"] = th
+    th.start()
+
+
+def kernels_preloaded() -> bool:
+    """True once :func:`start_preloading_kernels` has finished (or was never started)."""
+    th = _PRELOAD.get("thread")
+    return th is None or not th.is_alive()
 
 
 # --------------------------------------------------------------------------- scene items
@@ -804,6 +876,12 @@ class GraphEditor(QWidget):
         # what the Run button passes as run-only parameter values (the window fills in
         # the open session for source nodes)
         self.overrides_provider: Callable[[], dict] | None = None
+        #: called with a successful run's results on the run's thread, before
+        #: :attr:`run_finished`; its value is :attr:`last_prepared`. For the array work
+        #: a result's display needs (masks, thinning): numpy releases the GIL there,
+        #: while on the GUI thread it would hold the window.
+        self.prepare_result: Callable[[dict], Any] | None = None
+        self.last_prepared: Any = None
         self.path: Path | None = None
         self._states: dict[str, tuple[str, float]] = {}
         self._order: list[str] = []
@@ -832,6 +910,9 @@ class GraphEditor(QWidget):
         self.run_button.clicked.connect(lambda: self.run(self.overrides_provider()
                                                          if self.overrides_provider else None))
         self.cancel_button.clicked.connect(self.cancel)
+        # the kernels a run calls, loaded while the window starts (the first turn of its
+        # event loop) rather than in the first run: preload_kernels
+        QTimer.singleShot(0, start_preloading_kernels)
         self.fit_button = QPushButton("Fit")
         self.fit_button.setToolTip("show every node (F); wheel: zoom, middle/right drag or "
                                    "Space + drag: pan, + / -: zoom")
@@ -1296,9 +1377,19 @@ class GraphEditor(QWidget):
         cache = self.cache
         ov = copy.deepcopy(dict(overrides or {}))
 
+        prepare = self.prepare_result
+        self.last_prepared = None
+
         def work(progress: QtProgress) -> dict:
-            return g.execute(progress=progress, cache=cache, overrides=ov,
-                             observer=lambda *e: w.observed.emit(*e))
+            results = g.execute(progress=progress, cache=cache, overrides=ov,
+                                observer=lambda *e: w.observed.emit(*e))
+            if prepare is not None:
+                try:
+                    w.prepared = prepare(results)
+                except Exception as exc:  # said as the run's failure, naming the step
+                    raise GraphError(f"the run's result could not be prepared for display: "
+                                     f"{type(exc).__name__}: {exc}") from exc
+            return results
 
         w = Worker(work, self)
         w.progressed.connect(self._on_progress)
@@ -1354,6 +1445,7 @@ class GraphEditor(QWidget):
 
     def _on_done(self, results: dict) -> None:
         self.last_results = results
+        self.last_prepared = getattr(self._worker, "prepared", None)
         self._finish_states("done")
         self._say(f"ran {len(results)} nodes (cache: {self.cache.hits} hits)")
         self.run_finished.emit(results)

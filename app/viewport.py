@@ -37,7 +37,7 @@ from PySide6.QtWidgets import (
 )
 
 __all__ = ["DISPLAY_BUDGET", "STANDARD_VIEWS", "VIEW_KEYS", "Viewport", "cloud_in_object_frame",
-           "nearest_point_text", "scale_bar_title"]
+           "nearest_point_text", "scale_bar_title", "vertex_normals"]
 
 # Points drawn at most for a session's view clouds: llvmpipe (software OpenGL, no
 # multisampling) draws 200k points in about 60 ms a frame (measured on the 2-core machine).
@@ -175,6 +175,13 @@ class Viewport(QWidget):
         self._drain_timer.setSingleShot(True)
         self._drain_timer.setInterval(0)
         self._drain_timer.timeout.connect(self._drain)
+        # a frame asked for by show_cloud / remove: drawn in the next event-loop turn, so the
+        # caller's own work and the frame (up to DISPLAY_BUDGET points) are not one stall,
+        # and several requests in one turn make one frame
+        self._render_timer = QTimer(self)
+        self._render_timer.setSingleShot(True)
+        self._render_timer.setInterval(0)
+        self._render_timer.timeout.connect(self._render_now)
         self.warmed = False  # the first frames (shader compilation) are drawn
         self._warm_tries = 0
         self._data: dict[str, Any] = {}  # name -> pyvista dataset shown
@@ -219,6 +226,15 @@ class Viewport(QWidget):
         self._placeholder = QLabel("3D viewport (starts when first shown)")
         self._layout.addWidget(self._placeholder, 1)
         self._layout.addWidget(self.info)
+
+    def render_soon(self) -> None:
+        """Draw a frame in the next turn of the event loop (requests in one turn: one frame)."""
+        if self.plotter is not None and not self._render_timer.isActive():
+            self._render_timer.start()
+
+    def _render_now(self) -> None:
+        if self.plotter is not None:
+            self.plotter.render()
 
     # ----------------------------------------------------------------- lifetime
     def ensure_interactor(self) -> Any:
@@ -272,8 +288,12 @@ class Viewport(QWidget):
         tri = pv.Plane(center=(0, 0, 1000), i_resolution=1, j_resolution=1)
         self.show_mesh(tri, name="_warm_mesh", texture=np.full((4, 4, 3), 128, np.uint8),
                        render=False)
+        # and the translucent one-colour overlay of a model's filled surface
+        self.show_mesh(tri.translate((2.0, 0.0, 0.0)), name="_warm_overlay", render=False)
+        self._mesh_style["_warm_overlay"]["color"] = FILLED_COLOUR
+        self._draw("_warm_overlay", render=False)
         self.plotter.render()
-        for name in ("_warm_cloud", "_warm_mesh"):
+        for name in ("_warm_cloud", "_warm_mesh", "_warm_overlay"):
             self.remove(name, render=False)
         for title in list(self.plotter.scalar_bars.keys()):
             self.plotter.remove_scalar_bar(title, render=False)
@@ -292,6 +312,7 @@ class Viewport(QWidget):
         self._loader = self._mesh_loader = None
         self._arrivals.clear()
         self._drain_timer.stop()
+        self._render_timer.stop()
         if self.plotter is not None:
             self.plotter.close()
             self.plotter = None
@@ -321,7 +342,7 @@ class Viewport(QWidget):
         if self.plotter is not None:
             self.plotter.remove_actor(name, render=False)
             if render:
-                self.plotter.render()
+                self.render_soon()
         self.contents_changed.emit()
 
     def _set_clouds_visible(self, visible: bool, render: bool = True) -> None:
@@ -339,19 +360,47 @@ class Viewport(QWidget):
 
     def show_cloud(self, name: str, points: np.ndarray,
                    scalars: Mapping[str, np.ndarray] | None = None, render: bool = True) -> None:
-        """Show a point cloud ``(M, 3)`` mm with per-point scalars (replaces ``name``)."""
+        """Show a point cloud ``(M, 3)`` mm with per-point scalars (replaces ``name``).
+
+        With ``render`` the frame is drawn in the next event-loop turn
+        (:meth:`render_soon`); the actor is in the scene when this returns.
+        """
         import pyvista as pv
 
         pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
-        cloud = pv.PolyData(pts)
-        cloud["z"] = pts[:, 2]
+        arrays = {}
         for key, arr in (scalars or {}).items():
             arr = np.asarray(arr, dtype=np.float64).reshape(-1)
             if arr.size == len(pts):
-                cloud[key] = arr
+                arrays[key] = arr
+        if self._shows_already(name, pts, arrays):
+            # the same points and values (a tool re-applying no edits): no new VTK actor
+            if render:
+                self.render_soon()
+            return
+        cloud = pv.PolyData(pts)
+        cloud["z"] = pts[:, 2]
+        for key, arr in arrays.items():
+            cloud[key] = arr
         self._data[name] = cloud
         self._kinds[name] = "cloud"
-        self._draw(name, render=render)
+        self._draw(name, render=False)
+        if render:
+            self.render_soon()
+
+    def _shows_already(self, name: str, pts: np.ndarray, arrays: Mapping[str, np.ndarray]
+                       ) -> bool:
+        """True when cloud ``name`` is drawn with exactly these points and scalars."""
+        old = self._data.get(name)
+        if (old is None or self._kinds.get(name) != "cloud" or self.plotter is None
+                or name not in self.plotter.renderer.actors or old.n_points != len(pts)):
+            return False
+        keys = set(old.point_data.keys()) - {"z"}
+        if keys != set(arrays):
+            return False
+        return (np.array_equal(np.asarray(old.points), pts)
+                and all(np.array_equal(np.asarray(old.point_data[k]), arrays[k])
+                        for k in arrays))
 
     def show_session(self, session_path: str | os.PathLike, budget: int = DISPLAY_BUDGET,
                      block: bool = False) -> list[str]:
@@ -488,27 +537,36 @@ class Viewport(QWidget):
         loader.start()
         return True
 
-    def _model_loaded(self, name: str, arrays: dict, image: Any) -> None:
-        import pyvista as pv
+    def _model_loaded(self, name: str, built: dict, image: Any) -> None:
+        """Add the model the loader built; the overlay and the first frame in later turns.
 
+        Each step is its own event-loop turn (the textured actor, the filled overlay,
+        the first frame with its texture upload), so no turn holds the window for
+        the sum of them.
+        """
+        if "mesh" not in built:  # raw arrays (a caller of the old form)
+            built = _textured_model(built, image)
         self._mesh_loader = None
-        tri = np.asarray(arrays["triangles"], dtype=np.int64)
-        mesh = pv.PolyData(np.asarray(arrays["vertices"], dtype=np.float64),
-                           np.hstack([np.full((len(tri), 1), 3), tri]).ravel())
-        mesh.active_texture_coordinates = np.asarray(arrays["uvs"], dtype=np.float32)
-        self.show_mesh(mesh, name=name, texture=image, render=False)
-        note = self.model_note(len(tri))
-        filled = arrays.get("triangle_filled")
+        self.show_mesh(built["mesh"], name=name, texture=built["texture"], render=False)
         self.remove(f"{name}_filled", render=False)
-        if filled is not None and np.any(filled):
+        note = self.model_note(built["triangles"])
+        if built["filled"] is not None:
+            note += (f"; {built['n_filled']:,} filled (not measured) triangles in salmon")
+        self.info.setText(note)
+        QTimer.singleShot(0, lambda: self._overlay_loaded(name, built))
+
+    def _overlay_loaded(self, name: str, built: dict) -> None:
+        if self.plotter is None:
+            return
+        if built["filled"] is not None and name in self._data:
             # surface no view measured (Poisson's closure, filled holes): drawn over the
             # texture in one colour, so nobody takes it for measured shape
-            sub = mesh.extract_cells(np.flatnonzero(np.asarray(filled, bool))).extract_surface()
-            self.show_mesh(sub, name=f"{name}_filled", render=False)
-            self._mesh_style[f"{name}_filled"]["color"] = FILLED_COLOUR
+            self._data[f"{name}_filled"] = built["filled"]
+            self._kinds[f"{name}_filled"] = "mesh"
+            self._mesh_style[f"{name}_filled"] = {"scalars": None, "texture": None,
+                                                  "cmap": "viridis", "unit": "mm",
+                                                  "color": FILLED_COLOUR}
             self._draw(f"{name}_filled", render=False)
-            note += f"; {int(np.sum(filled)):,} filled (not measured) triangles in salmon"
-        self.info.setText(note)
         # the first frame of the new mesh (texture and vertex upload) in the next turn of the
         # event loop, so that neither turn holds the window for long
         QTimer.singleShot(0, lambda: self._model_drawn(name))
@@ -611,6 +669,10 @@ class Viewport(QWidget):
             st = self._mesh_style[name]
             kw = {"name": name, "reset_camera": False, "pickable": True,
                   "smooth_shading": True, "render": False}
+            if data.point_data.active_normals is not None:
+                # smooth (Phong) shading from the mesh's own normals: pyvista's
+                # smooth_shading would run VTK's normals filter here, on the GUI thread
+                kw.update(smooth_shading=False, interpolation="Phong")
             if st["texture"] is not None:
                 kw["texture"] = st["texture"]
             elif st["scalars"] is not None:
@@ -932,11 +994,67 @@ class _ViewLoader(QThread):
             self.loaded.emit(self._generation, *_load_view(job))
 
 
+def vertex_normals(vertices: np.ndarray, triangles: np.ndarray) -> np.ndarray:
+    """Unit vertex normals of a triangle mesh: the area-weighted mean of its faces' normals.
+
+    What smooth shading needs, computed with numpy (which releases the GIL for
+    the array work) so a loader thread can do it while the window keeps
+    running; VTK's normals filter would hold the GIL for its whole run.
+    A vertex that no triangle uses gets a zero normal.
+
+    Examples
+    --------
+    >>> v = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0]])
+    >>> vertex_normals(v, np.array([[0, 1, 2]])).tolist()
+    [[0.0, 0.0, 1.0], [0.0, 0.0, 1.0], [0.0, 0.0, 1.0]]
+    """
+    v = np.asarray(vertices, dtype=np.float64).reshape(-1, 3)
+    t = np.asarray(triangles, dtype=np.int64).reshape(-1, 3)
+    face = np.cross(v[t[:, 1]] - v[t[:, 0]], v[t[:, 2]] - v[t[:, 0]])  # 2 x area, outward
+    n = np.zeros_like(v)
+    for k in range(3):  # one bincount per component: the sum over each vertex's faces
+        w = np.repeat(face[:, k], 3)
+        n[:, k] = np.bincount(t.ravel(), weights=w, minlength=len(v))
+    length = np.linalg.norm(n, axis=1, keepdims=True)
+    return np.divide(n, length, out=np.zeros_like(n), where=length > 0)
+
+
+def _textured_model(arrays: Mapping[str, np.ndarray], image: np.ndarray) -> dict[str, Any]:
+    """The display objects of a textured model: the mesh, its texture, the filled overlay.
+
+    Built on the loader thread: the arrays are copied and the vertex normals
+    computed by numpy with the GIL released, so the GUI thread only adds actors.
+    """
+    import pyvista as pv
+
+    verts = np.ascontiguousarray(arrays["vertices"], dtype=np.float64)
+    tri = np.ascontiguousarray(arrays["triangles"], dtype=np.int64).reshape(-1, 3)
+    normals = vertex_normals(verts, tri)
+    mesh = pv.PolyData(verts, np.hstack([np.full((len(tri), 1), 3), tri]).ravel())
+    mesh.active_texture_coordinates = np.asarray(arrays["uvs"], dtype=np.float32)
+    mesh.point_data["Normals"] = normals
+    mesh.point_data.active_normals_name = "Normals"
+    out: dict[str, Any] = {"mesh": mesh, "texture": pv.Texture(image), "triangles": len(tri),
+                           "filled": None, "n_filled": 0}
+    filled = arrays.get("triangle_filled")
+    if filled is not None and np.any(filled):
+        sub = tri[np.asarray(filled, bool).reshape(-1)]
+        used, local = np.unique(sub, return_inverse=True)
+        overlay = pv.PolyData(verts[used],
+                              np.hstack([np.full((len(sub), 1), 3),
+                                         local.reshape(-1, 3)]).ravel())
+        overlay.point_data["Normals"] = normals[used]
+        overlay.point_data.active_normals_name = "Normals"
+        out["filled"], out["n_filled"] = overlay, len(sub)
+    return out
+
+
 class _MeshLoader(QThread):
     """Reads a textured mesh (the NPZ arrays of ``texture_session``) and its PNG atlas (RGB).
 
     ``np.load`` and ``cv2.imread`` spend their time outside Python, so the
-    window keeps the GIL (a VTK OBJ reader on a thread holds it for the whole read).
+    window keeps the GIL (a VTK OBJ reader on a thread holds it for the whole read);
+    the display objects are built here too (:func:`_textured_model`).
     """
 
     loaded = Signal(object, object)
@@ -953,4 +1071,4 @@ class _MeshLoader(QThread):
                       if k in d.files}
         png = self._path.with_suffix(".png")
         image = cv2.imread(os.fspath(png), cv2.IMREAD_COLOR)[:, :, ::-1].copy()
-        self.loaded.emit(arrays, image)
+        self.loaded.emit(_textured_model(arrays, image), image)

@@ -1,7 +1,11 @@
 """The window driven as a user would: capture, process, view, export, save and reopen.
 
 Timings are printed (run with ``-s``), never asserted: launch-to-window time
-and the longest event-loop stall during a capture, measured with a 10 ms timer.
+and the longest event-loop stall of each phase (capture, process and draw, a graph run
+in the editor, stitch + mesh + draw), measured with a 10 ms timer
+(:class:`fringescan.app.stall_meter.StallMeter`), with what the stall was made of: the
+CPU each thread of the window's process used during it and the longest event-loop turn
+(``benchmarks/bench_gui_stall.py --runs N`` prints the same over several runs).
 """
 
 from __future__ import annotations
@@ -9,69 +13,13 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
-import threading
 import time
-import traceback
-from pathlib import Path
 
 import numpy as np
 import pytest
-from PySide6.QtCore import QSettings, QTimer
+from PySide6.QtCore import QSettings
 
-
-class StallMeter:
-    """Largest gap between ticks of a 10 ms QTimer: how long the event loop was blocked.
-
-    A watchdog thread samples the GUI thread's stack while a gap is open, so
-    :attr:`where` names the code that blocked longest (printed with the figures).
-    """
-
-    def __init__(self) -> None:
-        self.timer = QTimer()
-        self.timer.setInterval(10)
-        self.timer.timeout.connect(self._tick)
-        self.last = None
-        self.max_gap = 0.0
-        self.ticks = 0
-        self.where = ""
-        self._running = False
-        self._gui_thread = threading.get_ident()
-
-    def _tick(self) -> None:
-        now = time.perf_counter()
-        if self.last is not None:
-            self.max_gap = max(self.max_gap, now - self.last)
-        self.last = now
-        self.ticks += 1
-
-    def _watch(self) -> None:
-        while self._running:
-            time.sleep(0.01)
-            last = self.last
-            gap = time.perf_counter() - last if last is not None else 0.0
-            if gap > max(self.max_gap, 0.05):
-                frame = sys._current_frames().get(self._gui_thread)
-                if frame is not None:
-                    ours = [f for f in traceback.extract_stack(frame)
-                            if "fringescan" in f.filename or "/app/" in f.filename]
-                    inner = traceback.extract_stack(frame)[-1]
-                    self.where = " <- ".join(
-                        f"{Path(f.filename).name}:{f.lineno} {f.name}"
-                        for f in [inner, *ours[::-1][:3]])
-
-    def start(self) -> None:
-        self.last = time.perf_counter()
-        self.timer.start()
-        self._running = True
-        threading.Thread(target=self._watch, daemon=True).start()
-
-    def stop(self) -> None:
-        self.timer.stop()
-        self._running = False
-
-    def report(self) -> str:
-        """The longest stall in ms and where the GUI thread was then."""
-        return f"{1000 * self.max_gap:.0f} ms" + (f" (in {self.where})" if self.where else "")
+from fringescan.app.stall_meter import StallMeter
 
 
 @pytest.fixture
@@ -88,6 +36,11 @@ def _window(qtbot, settings):
     qtbot.waitExposed(w)
     qtbot.waitUntil(lambda: w.viewport.plotter is not None, timeout=15000)
     qtbot.waitUntil(lambda: w.viewport.warmed, timeout=15000)
+    # start-up ends when the editor has loaded the processing kernels (graph_editor.
+    # preload_kernels: their loading holds the GIL, as the viewport's warm-up holds the GUI)
+    from fringescan.app.graph_editor import kernels_preloaded
+
+    qtbot.waitUntil(kernels_preloaded, timeout=60000)
     return w
 
 
@@ -150,6 +103,7 @@ def test_turntable_session_to_textured_mesh_export_and_reopen(window, qtbot, tmp
     qtbot.waitUntil(lambda: not panel.is_busy, timeout=5000)
     print(f"\nlongest event-loop stall during a {N_VIEWS}-view capture: "
           f"{meter.report()} ({meter.ticks} ticks of 10 ms)")
+    print(f"  {meter.details()}")
     assert panel.ring.states == dict.fromkeys(range(N_VIEWS), "captured")
     # the raw frame and its histogram: 10 ms exposure leaves the 14-bit camera unsaturated
     w.tabs.setCurrentIndex(1)
@@ -172,6 +126,7 @@ def test_turntable_session_to_textured_mesh_export_and_reopen(window, qtbot, tmp
     qtbot.waitUntil(lambda: not panel.is_busy, timeout=5000)
     print(f"longest event-loop stall while processing {N_VIEWS} views and drawing their "
           f"clouds: {meter.report()}")
+    print(f"  {meter.details()}")
     assert panel.ring.states == dict.fromkeys(range(N_VIEWS), "processed")
     names = [f"view_{i:03d}" for i in range(N_VIEWS)]
     assert w.viewport.actor_names() == names
@@ -232,6 +187,7 @@ def test_turntable_session_to_textured_mesh_export_and_reopen(window, qtbot, tmp
     meter.stop()
     print(f"longest event-loop stall during a graph run in the editor (worker thread): "
           f"{meter.report()}")
+    print(f"  {meter.details()}")
     qtbot.waitUntil(lambda: not w.editor.is_running, timeout=5000)
     assert all(w.editor.node_state(n)[0] == "done" for n in w.editor.graph.node_ids)
     assert "graph_result" in w.viewport.actor_names()
@@ -262,6 +218,7 @@ def test_turntable_session_to_textured_mesh_export_and_reopen(window, qtbot, tmp
     qtbot.waitUntil(lambda: not panel.is_busy, timeout=5000)
     print(f"longest event-loop stall during stitch + mesh + texture of {N_VIEWS} views and "
           f"drawing the textured mesh: {meter.report()}")
+    print(f"  {meter.details()}")
     result = blocker.args[0]
     reg = result["registration"]
     assert reg["views"] == list(range(N_VIEWS)) and result["rescan"] == []
