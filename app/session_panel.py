@@ -56,6 +56,7 @@ __all__ = [
     "ProcessWorker",
     "SessionPanel",
     "ViewRing",
+    "build_session_model",
     "capture_views",
     "default_graph_name",
     "frame_rate_text",
@@ -227,6 +228,17 @@ def view_reasons(session_path: str | os.PathLike) -> dict[int, str]:
 
     s = Session.open(session_path)
     states = view_states(session_path)
+    text = quality_text
+    from fringescan.processing.stereo import is_two_camera_manifest
+
+    if is_two_camera_manifest(s.manifest):  # the line `fringescan stereo process` prints
+        from fringescan.processing.stereo import quality_line
+
+        def text(q: dict, i: int = 0) -> str:
+            try:
+                return re.sub(r"^view \d+: ", "", quality_line(i, q))
+            except KeyError:  # figures of an older writer: shown as stored
+                return quality_text(q)
     out: dict[int, str] = {}
     for v in s.views:
         i = int(v["index"])
@@ -242,7 +254,7 @@ def view_reasons(session_path: str | os.PathLike) -> dict[int, str]:
             out[i] = f"view {i}: captured, not processed"
         else:
             figures = {k: x for k, x in quality.items() if k != "problem"}
-            out[i] = (f"view {i}: processed \u2014 {quality_text(figures)}" if figures
+            out[i] = (f"view {i}: processed \u2014 {text(figures)}" if figures
                       else f"view {i}: processed")
     return out
 
@@ -408,8 +420,13 @@ def _maps_of(results: Mapping) -> dict[str, np.ndarray]:
 
 def process_views(session_path: str | os.PathLike, views: list[int] | None = None,
                   graph: Any = None, progress: Progress | None = None,
-                  on_view: Callable[[int, dict], None] | None = None) -> dict[int, dict]:
+                  on_view: Callable[[int, dict], None] | None = None,
+                  check: bool = False) -> dict[int, dict]:
     """Run a processing graph over views of a session (as ``fringescan process``).
+
+    A two-camera session (manifest ``cameras``) is measured by
+    :func:`fringescan.processing.stereo.process_stereo_view` instead, view by
+    view, as ``fringescan stereo process`` does (``graph`` does not apply to it).
 
     Parameters
     ----------
@@ -417,12 +434,18 @@ def process_views(session_path: str | os.PathLike, views: list[int] | None = Non
     views : list of int, optional
         Default: every captured view.
     graph : Graph, dict or None
-        The graph (or its JSON document) with a ``source.session_view`` node;
-        default the built-in graph of the session's protocol.
+        The per-view graph (or its JSON document) with a ``source.session_view``
+        node; default the per-view graph of the shipped whole-session graph
+        (:data:`fringescan.plugins.session_nodes.SESSION_GRAPH`), or the built-in
+        graph of the session's protocol when that one cannot read it (FFT).
     progress : Progress, optional
         Each view gets an equal share.
     on_view : callable, optional
         ``on_view(index, result)`` after each view, with ``result`` as returned.
+    check : bool
+        Check the frames, shifts, periods and calibration of the views first
+        (``fringescan check``, as ``session.views`` with ``check`` on); a session
+        that fails is refused with the findings, nothing processed.
 
     Returns
     -------
@@ -435,12 +458,13 @@ def process_views(session_path: str | os.PathLike, views: list[int] | None = Non
     ------
     ValueError
         Incomplete views (naming the missing frames), a graph without a session
-        source, or a graph that does not validate.
+        source, a graph that does not validate, or failed checks.
     GraphError
         A node failed (the node is named).
     """
     from fringescan.plugins.graph import Graph
     from fringescan.processing.session import Session
+    from fringescan.processing.stereo import is_two_camera_manifest
     from fringescan.resources import graph_path
 
     progress = ensure_progress(progress)
@@ -453,8 +477,16 @@ def process_views(session_path: str | os.PathLike, views: list[int] | None = Non
         raise ValueError("the session is incomplete, nothing was processed: " + "; ".join(
             f"view {v}: {len(m)} frames missing, first {m[0].name}"
             for v, m in incomplete.items()) + " (capture or rescan those views)")
+    if is_two_camera_manifest(session.manifest):
+        return _process_two_camera_views(session_path, views, progress, on_view)
     if graph is None:
-        graph = Graph.load(graph_path(default_graph_name(session.manifest)))
+        name = default_graph_name(session.manifest)
+        if name == "thesis-sculpture":
+            from fringescan.plugins.session_nodes import load_session_graph, view_graph_of
+
+            graph = view_graph_of(load_session_graph())
+        else:
+            graph = Graph.load(graph_path(name))
     elif isinstance(graph, Mapping):
         graph = Graph.from_dict(graph)
     sources = [n for n in graph.node_ids if graph.node_type(n) == "source.session_view"]
@@ -477,6 +509,15 @@ def process_views(session_path: str | os.PathLike, views: list[int] | None = Non
     if problems:
         raise ValueError("the graph is not valid: " + "; ".join(problems))
     apply_reference_plane(graph, session.manifest)
+    if check and views:
+        from fringescan.processing.checks import check_session
+
+        progress.update(0.0, "checking the frames, shifts and periods")
+        checked = check_session(session, list(views), shift_views=list(views)[:1])
+        if not checked.ok:
+            raise ValueError("the session fails its checks, nothing was processed: "
+                             + "; ".join(f.line() for f in checked.errors)
+                             + f" (`fringescan check {session_path}` for the report)")
     out: dict[int, dict] = {}
     for k, v in enumerate(views):
         sub = SubProgress(progress, k / len(views), (k + 1) / len(views), prefix=f"view {v}: ")
@@ -492,6 +533,104 @@ def process_views(session_path: str | os.PathLike, views: list[int] | None = Non
             on_view(v, out[v])
     progress.update(1.0, f"processed {len(views)} views")
     return out
+
+
+def _process_two_camera_views(session_path: str | os.PathLike, views: list[int],
+                              progress: Progress,
+                              on_view: Callable[[int, dict], None] | None) -> dict[int, dict]:
+    """:func:`process_views` of a two-camera session: both cameras' phase, matched, triangulated.
+
+    Each view as ``fringescan stereo process`` measures it (its ``results/points.ply``
+    and quality in the manifest); an empty or mostly invalid view is returned with its
+    ``problem``, as for one camera.
+    """
+    from fringescan.processing.stereo import process_stereo_view
+
+    out: dict[int, dict] = {}
+    for k, v in enumerate(views):
+        sub = SubProgress(progress, k / len(views), (k + 1) / len(views), prefix=f"view {v}: ")
+        r = process_stereo_view(session_path, int(v), progress=sub)
+        out[v] = {"paths": list(r["paths"]), "n_points": r["n_points"],
+                  "quality": dict(r["quality"]),
+                  # the line `stereo process` prints, without its "view N: " (the ring adds it)
+                  "quality_text": re.sub(r"^view \d+: ", "", r["quality_text"]),
+                  "problem": r["problem"], "maps": {}}
+        if on_view is not None:
+            on_view(v, out[v])
+    progress.update(1.0, f"processed {len(views)} views (two cameras)")
+    return out
+
+
+def build_session_model(session_path: str | os.PathLike, graph: Any = None, *,
+                        texture: Mapping | None = None,
+                        progress: Progress | None = None) -> dict:
+    """Stitch + mesh with a whole-session graph's own nodes and parameters, then texture.
+
+    The part of ``graph`` after its ``session.views`` node
+    (:func:`fringescan.plugins.session_nodes.model_graph`: registration, meshing,
+    ``session.save_model``) runs on the clouds Process wrote, so the model is the
+    one the graph run from the editor or ``fringescan run`` gives; then the
+    textured viewing copy (:func:`fringescan.processing.model.texture_session`).
+
+    Parameters
+    ----------
+    session_path : path
+        A processed session.
+    graph : Graph, dict or None
+        A graph with one ``session.views`` node (or its JSON document); default the
+        shipped :data:`~fringescan.plugins.session_nodes.SESSION_GRAPH`.
+    texture : mapping, optional
+        Keyword arguments of :func:`~fringescan.processing.model.texture_session`.
+    progress : Progress, optional
+        The graph 0-80 %, the texture 80-100 %.
+
+    Returns
+    -------
+    dict
+        As :func:`fringescan.processing.model.build_model`: ``registration`` (the
+        document written), ``mesh`` (``model/mesh.json``), ``textured`` (the OBJ),
+        ``rescan`` (views the registration flagged); plus ``graph`` (the document run).
+
+    Raises
+    ------
+    GraphError
+        A node failed (named, with its reason); nothing of the model is written
+        when registration or meshing fails.
+    """
+    import json
+
+    from fringescan.plugins.graph import Graph
+    from fringescan.plugins.session_nodes import load_session_graph, model_graph
+    from fringescan.processing.model import model_paths, texture_session
+
+    progress = ensure_progress(progress)
+    if graph is None:
+        graph = load_session_graph()
+    elif isinstance(graph, Mapping):
+        graph = Graph.from_dict(graph)
+    g = model_graph(graph, session_path)
+    g.execute(progress=SubProgress(progress, 0.0, 0.8))
+    paths = model_paths(session_path)
+    reg = json.loads(paths["registration"].read_text(encoding="utf-8"))
+    props = json.loads(paths["mesh_info"].read_text(encoding="utf-8"))
+    # the meshing parameters, as `fringescan mesh` records them (exports' provenance reads
+    # them); the mesh itself is unchanged, so its recorded hash stays true
+    used = {}
+    for n in g.node_ids:
+        if g.node_type(n) in ("mesh.poisson", "session.save_model"):
+            used.update(g.params(n))
+    if used and props.get("parameters") is None:
+        from fringescan.processing.session import atomic_write_text
+
+        props["parameters"] = used
+        atomic_write_text(paths["mesh_info"], json.dumps(props, indent=1, default=float))
+    files = texture_session(session_path, progress=SubProgress(progress, 0.8, 1.0, "texture: "),
+                            **dict(texture or {}))
+    rescan = [int(v) for v, d in zip(reg["views"], reg["diagnostics"], strict=True)
+              if d["rescan"]]
+    progress.update(1.0, f"model: {props['triangles']} triangles from {len(reg['views'])} views")
+    return {"registration": reg, "mesh": props, "textured": os.fspath(files[0]),
+            "rescan": rescan, "graph": g.to_dict()}
 
 
 # --------------------------------------------------------------------------- worker process
@@ -540,9 +679,7 @@ def _run_job(kind: str, kwargs: dict, queue: Any, progress: Any) -> None:
                                on_view=lambda v, s: queue.put(("view", v, s, None)),
                                **kwargs)
     elif kind == "model":
-        from fringescan.processing.model import build_model
-
-        result = build_model(progress=progress, **kwargs)
+        result = build_session_model(progress=progress, **kwargs)
     elif kind == "export":
         from fringescan.processing.model import export_session_mesh
 
@@ -1224,7 +1361,12 @@ class SessionPanel(QWidget):
                                                     "tilt_deg": tilt_deg}})
 
     def process(self, views: list[int] | None = None, redo: bool = False) -> bool:
-        """Process captured views in the worker process with the editor's graph or the built-in one.
+        """Process captured views in the worker process: the ``session.views`` part of
+        :meth:`session_graph` (its per-view graph, its ``check`` and ``views``).
+
+        When the editor holds a per-view graph (a ``source.session_view``) rather than
+        a whole-session one, that graph runs on each view instead. A two-camera session
+        is measured by both cameras (:func:`process_views`).
 
         Processing resumes where it stopped: by default only the captured views
         that are not processed yet are processed (a finished view has its
@@ -1254,8 +1396,33 @@ class SessionPanel(QWidget):
             self._pending_note = skipped
         else:
             self._pending_note = ""
+        try:
+            session_graph, origin = self.session_graph()
+        except ValueError as exc:
+            self._say(str(exc), error=True)
+            return False
+        from fringescan.plugins.session_nodes import aggregate_node, parse_views
+
+        agg = session_graph.params(aggregate_node(session_graph))
         graph = None
-        if self.graph_provider is not None:
+        if origin == "editor":  # the editor's whole-session graph: its per-view graph
+            from fringescan.plugins.session_nodes import view_graph_of
+
+            try:
+                graph = view_graph_of(session_graph)
+                if agg["views"].strip() and views is not None:  # its selection of views
+                    known = (sorted(view_states(path)) if (Path(path) / "session.json")
+                             .is_file() else list(views))
+                    named = parse_views(agg["views"], known)
+                    views = [v for v in views if v in named]
+            except ValueError as exc:
+                self._say(f"the editor's session graph: {exc}", error=True)
+                return False
+            if views is not None and not views:
+                self._say(f"the editor's session graph names views {agg['views']}: none of "
+                          "them is left to process", error=True)
+                return False
+        elif self.graph_provider is not None:  # the editor's per-view graph, as before
             g = self.graph_provider()
             if g is not None and any(g.node_type(n) == "source.session_view"
                                      for n in g.node_ids):
@@ -1264,21 +1431,50 @@ class SessionPanel(QWidget):
         self._say(f"processing views {views_text(views)}..." if views is not None
                   else "processing...")
         return self._start("process", {"session_path": path, "views": views,
-                                       "graph": None if graph is None else graph.to_dict()})
+                                       "graph": None if graph is None else graph.to_dict(),
+                                       "check": bool(agg["check"])})
+
+    def session_graph(self) -> tuple[Any, str]:
+        """The whole-session graph the buttons run, and whose it is (``"editor"`` or
+        ``"shipped"``).
+
+        The editor's graph when it holds a ``session.views`` node (so a parameter
+        changed there changes what Process and Stitch + mesh do), else the shipped
+        :data:`~fringescan.plugins.session_nodes.SESSION_GRAPH`. Raises ValueError
+        when the editor's graph holds more than one ``session.views`` node.
+        """
+        from fringescan.plugins.session_nodes import aggregate_node, load_session_graph
+
+        g = self.graph_provider() if self.graph_provider is not None else None
+        if g is not None and aggregate_node(g) is not None:
+            return g, "editor"
+        return load_session_graph(registry=None if g is None else g.registry), "shipped"
 
     def build_model(self, texture_triangles: int = 40000, texture_px: int = 1024,
-                    depth: int = 8) -> bool:
+                    depth: int | None = None) -> bool:
         """Stitch, mesh and texture the processed views on a worker (``SESSION/model/``).
 
-        As ``fringescan stitch``, ``fringescan mesh`` and a textured viewing
-        copy (:func:`fringescan.processing.model.build_model`); views the
-        registration asks to rescan are flagged on the ring.
+        The registration, meshing and ``session.save_model`` nodes of
+        :meth:`session_graph` with their parameters
+        (:func:`build_session_model`), then a textured viewing copy; views the
+        registration asks to rescan are flagged on the ring. ``depth`` (None: the
+        graph's) overrides the Poisson octree depth for this run.
         """
         path = self._folder()
         if path is None:
             return False
-        self._say("stitching and meshing...")
-        return self._start("model", {"session_path": path, "mesh": {"depth": int(depth)},
+        try:
+            graph, origin = self.session_graph()
+        except ValueError as exc:
+            self._say(str(exc), error=True)
+            return False
+        if depth is not None:
+            for n in graph.node_ids:
+                if graph.node_type(n) == "mesh.poisson":
+                    graph.set_param(n, "depth", int(depth))
+        whose = "the editor's session graph" if origin == "editor" else "thesis-session"
+        self._say(f"stitching and meshing ({whose})...")
+        return self._start("model", {"session_path": path, "graph": graph.to_dict(),
                                      "texture": {"triangles": int(texture_triangles),
                                                  "texture_size_px": int(texture_px)}})
 

@@ -11,6 +11,13 @@ draws on the node. ``session.save_model`` writes the registration and the mesh i
 the session's ``model/`` folder as ``fringescan stitch`` and ``fringescan mesh`` do,
 so the shipped ``thesis-session`` graph holds the whole chain.
 
+The window's session panel runs that graph in two parts (:data:`SESSION_GRAPH`, or the
+editor's session graph): Process runs the aggregate's per-view graph view by view
+(:func:`view_graph_of`; resumable, each cloud drawn as it finishes), Stitch + mesh the nodes
+after it (:func:`model_graph`), fed by ``session.processed_views`` from what Process wrote.
+A two-camera session (manifest ``cameras``) is measured by both cameras
+(:func:`~fringescan.processing.stereo.process_stereo_view`) in place of the per-view graph.
+
 Registered through the ``fringescan.nodes`` entry point ``session =
 fringescan.plugins.session_nodes:NODES``.
 """
@@ -26,8 +33,13 @@ import fringescan.plugins.stitching_nodes  # noqa: F401 - declares the views/reg
 from fringescan.plugins.graph import Graph, GraphError, Node, Param, Port
 from fringescan.processing.progress import Cancelled, Progress, SubProgress, check_cancelled
 
-__all__ = ["NODES", "SaveModelNode", "SessionViewsProcessNode", "cloud_to_view",
-           "parse_views"]
+__all__ = ["NODES", "SESSION_GRAPH", "ProcessedViewsNode", "SaveModelNode",
+           "SessionViewsProcessNode", "aggregate_node", "cloud_to_view", "load_session_graph",
+           "model_graph", "parse_views", "view_graph_of"]
+
+#: The whole-session graph the window's session panel runs by default (issue 13 item 2):
+#: Process runs its ``session.views`` part, Stitch + mesh the rest.
+SESSION_GRAPH = "thesis-session"
 
 
 def parse_views(text: str, available: list[int]) -> list[int]:
@@ -158,7 +170,6 @@ class SessionViewsProcessNode(Node):
             view_quality,
             write_graph_outputs,
         )
-        from fringescan.processing.registration import turntable_poses
         from fringescan.processing.session import Session
 
         if not params["path"]:
@@ -190,7 +201,14 @@ class SessionViewsProcessNode(Node):
                 report(f"view {v}", "failed", why)
             else:
                 ready.append(v)
-        if params["check"] and ready:
+        from fringescan.processing.stereo import is_two_camera_manifest
+
+        two_camera = is_two_camera_manifest(session.manifest)
+        if two_camera and not params["write"]:
+            raise ValueError("session.views: a two-camera session's views are measured into "
+                             "their results/points.ply (as `fringescan stereo process`); set "
+                             "'write results' on")
+        if params["check"] and ready and not two_camera:  # the checks read one camera
             from fringescan.processing.checks import check_session
 
             checked = check_session(session, ready, shift_views=ready[:1])
@@ -205,6 +223,17 @@ class SessionViewsProcessNode(Node):
             sub = SubProgress(progress, i / len(ready), (i + 1) / len(ready),
                               prefix=f"view {v}: ")
             report(f"view {v}", "running")
+            if two_camera:  # both cameras, matched along rectified rows (issue 16)
+                row, cloud = _two_camera_view(params["path"], int(v), sub, full_scale)
+                angle = float(session._view(v).get("angle_deg") or 0.0)
+                row["angle_deg"] = angle
+                rows.append(row)
+                report(f"view {v}", row["state"], row["why"] or row["quality"])
+                if cloud is not None:
+                    clouds.append(cloud)
+                    angles.append(angle)
+                    indices.append(int(v))
+                continue
             g = Graph.from_dict(template.to_dict(), registry=template.registry)
             for n in g.node_ids:
                 if g.node_type(n) == "source.session_view":
@@ -273,14 +302,80 @@ class SessionViewsProcessNode(Node):
         ap, ad = cal.turntable_axis_point, cal.turntable_axis_direction
         axis_point = None if ap is None else np.asarray(ap, dtype=np.float64)
         axis_direction = None if ad is None else np.asarray(ad, dtype=np.float64)
-        prior = (None if axis_point is None or axis_direction is None
-                 else turntable_poses(angles, axis_point, axis_direction))
+        priors, groups, passes = _session_priors(session, indices, angles, axis_point,
+                                                 axis_direction)
+        prior = (np.stack(priors) if priors and all(T is not None for T in priors)
+                 else None)
         progress.update(1.0, f"{len(clouds)} views")
         return {"views": {"clouds": clouds, "angles_deg": angles, "views": indices,
-                          "prior_poses": prior, "axis_point": axis_point,
+                          "prior_poses": prior, "priors": priors, "groups": groups,
+                          "passes": passes, "axis_point": axis_point,
                           "axis_direction": axis_direction,
                           "session_path": os.fspath(params["path"])},
                 "report": {"views": rows}}
+
+
+def _two_camera_view(path: str, view: int, progress: Progress,
+                     full_scale: float) -> tuple[dict, Any]:
+    """One view of a two-camera session measured and written
+    (:func:`~fringescan.processing.stereo.process_stereo_view`), its cloud read back as
+    ``fringescan stitch`` reads it: ``(report row, ViewCloud or None)``."""
+    import re
+
+    from fringescan.processing.registration import ViewCloud
+    from fringescan.processing.session import SessionError, read_ply
+    from fringescan.processing.stereo import process_stereo_view
+
+    try:
+        r = process_stereo_view(path, view, progress=progress)
+    except (SessionError, ValueError) as exc:
+        return {"view": view, "state": "failed", "why": str(exc)}, None
+    text = re.sub(r"^view \d+: ", "", r["quality_text"])
+    row = {"view": view, "state": "failed" if r["problem"] else "done",
+           "why": r["problem"] or "", "quality": text, "n_points": r["n_points"]}
+    if r["problem"] or not r["path"]:
+        return row, None
+    ply = read_ply(r["path"])
+    pts = np.stack([ply["x"], ply["y"], ply["z"]], axis=1).astype(np.float64)
+    nrm = (np.stack([ply["nx"], ply["ny"], ply["nz"]], axis=1).astype(np.float64)
+           if "nx" in ply else None)
+    col = None
+    if "intensity" in ply:
+        g = np.clip(ply["intensity"].astype(np.float64) / full_scale, 0.0, 1.0)
+        col = np.repeat(g[:, None], 3, axis=1)
+    return row, ViewCloud(pts, nrm, col, name=f"view {view}")
+
+
+def _session_priors(session: Any, indices: list[int], angles: list[float],
+                    axis_point: np.ndarray | None,
+                    axis_direction: np.ndarray | None) -> tuple[list, list, list]:
+    """Each view's prior, prior group and pass, as ``fringescan stitch`` reads them
+    (:func:`~fringescan.processing.registration.read_session_views`): the view's
+    ``pose``, else its angle with its pass's turntable axis (group ``"pass N"``: the
+    object was set down anew for each pass), else none."""
+    from fringescan.processing.registration import _pass_axes, turntable_poses
+
+    calib_axis = (None if axis_point is None or axis_direction is None
+                  else (axis_point, axis_direction))
+    axes = _pass_axes(session.manifest, calib_axis)
+    priors: list[np.ndarray | None] = []
+    groups: list[str | None] = []
+    passes: list[int] = []
+    for v, a in zip(indices, angles, strict=True):
+        entry = session._view(v)
+        number = int(entry.get("pass", 0))
+        axis = axes.get(number, calib_axis)
+        passes.append(number)
+        if entry.get("pose") is not None:
+            priors.append(np.asarray(entry["pose"], dtype=np.float64))
+            groups.append("pose")
+        elif entry.get("angle_deg") is not None and axis is not None:
+            priors.append(turntable_poses([a], axis[0], axis[1])[0])
+            groups.append(f"pass {number}")
+        else:
+            priors.append(None)
+            groups.append(None)
+    return priors, groups, passes
 
 
 class SaveModelNode(Node):
@@ -325,10 +420,17 @@ class SaveModelNode(Node):
         if not root:
             raise ValueError("session.save_model: the views carry no session folder (feed it "
                              "from session.views)")
+        merged = [d["merged"] for d in reg.diagnostics]
+        if sum(merged) < 2:  # as `fringescan stitch` refuses it: nothing written
+            raise ValueError(f"no two views of {root} could be registered together: "
+                             + "; ".join(d["reason"] for d in reg.diagnostics if d["reason"]))
         paths = model_paths(root)
         doc = reg.to_dict()
         doc["views"] = list(v["views"])
         doc["angles_deg"] = list(v["angles_deg"])
+        for key in ("passes", "groups"):  # multi-pass sessions, as `fringescan stitch` writes
+            if v.get(key) is not None:
+                doc[key] = list(v[key])
         atomic_write_text(paths["registration"], json.dumps(doc, indent=1, default=float))
         if mesh.vertex_colors is not None:
             mesh = dataclasses.replace(mesh)  # the input is shared (cache): never modified
@@ -361,4 +463,147 @@ class SaveModelNode(Node):
                 "report": {"triangles": props["triangles"], "views": list(v["views"])}}
 
 
-NODES = [SessionViewsProcessNode, SaveModelNode]
+class ProcessedViewsNode(Node):
+    """The clouds Process already wrote, with the manifest's priors (no processing again)."""
+
+    type_name = "session.processed_views"
+    version = 1
+    category = "session"
+    description = ("Read the clouds processing wrote (each view's results/points.ply) with "
+                   "their priors (the view's pose, or its turntable angle with its pass's "
+                   "axis), as `fringescan stitch` reads them: the session panel's Stitch + "
+                   "mesh feeds a session graph's registration and meshing from it.")
+    outputs = (Port("views", "views", "clouds (camera frames, mm) with views, angles, priors"),)
+    params = (
+        Param("path", "str", "", kind="folder", label="session folder",
+              description="a processed session"),
+        Param("views", "str", "", label="views",
+              description="comma-separated view numbers, e.g. 0, 3, 5; empty: every view"),
+    )
+    cacheable = False  # reads files
+
+    def run(self, inputs: dict, params: dict, progress: Progress) -> dict:
+        from fringescan.processing.registration import read_session_views
+        from fringescan.processing.session import Session
+
+        if not params["path"]:
+            raise ValueError("session.processed_views: set 'session folder' (path) to a "
+                             "processed session")
+        if not os.path.isfile(os.path.join(params["path"], "session.json")):
+            raise ValueError(f"session.processed_views: {params['path']} is not a session "
+                             "folder (no session.json)")
+        session = Session.open(params["path"])
+        wanted = parse_views(params["views"], session.view_indices)
+        d = read_session_views(session)
+        if params["views"].strip():
+            keep = [i for i, v in enumerate(d["views"]) if v in wanted]
+            for key in ("clouds", "angles_deg", "views", "passes", "priors", "groups"):
+                d[key] = [d[key][i] for i in keep]
+        if len(d["clouds"]) < 2:
+            raise ValueError(f"session.processed_views: {params['path']} has "
+                             f"{len(d['clouds'])} processed view(s) of those asked for; "
+                             "stitching needs at least two")
+        progress.update(1.0, f"{len(d['clouds'])} views read")
+        return {"views": d}
+
+
+# --------------------------------------------------------------------------- the panel's parts
+def aggregate_node(graph: Graph) -> str | None:
+    """The id of the graph's ``session.views`` node (None: it has none).
+
+    Raises
+    ------
+    ValueError
+        More than one: which one the session panel should run is not clear.
+    """
+    ids = [n for n in graph.node_ids if graph.node_type(n) == "session.views"]
+    if len(ids) > 1:
+        raise ValueError(f"the graph holds {len(ids)} session.views nodes ({', '.join(ids)}); "
+                         "the session panel runs a graph with one")
+    return ids[0] if ids else None
+
+
+def load_session_graph(name: str = SESSION_GRAPH, registry: Any = None) -> Graph:
+    """A shipped whole-session graph (default :data:`SESSION_GRAPH`)."""
+    from fringescan.resources import graph_path
+
+    if registry is None:
+        from fringescan.plugins.registry import default_registry
+
+        registry = default_registry()
+    return Graph.load(graph_path(name), registry=registry)
+
+
+def view_graph_of(graph: Graph, manifest: dict | None = None) -> Graph:
+    """The per-view graph the ``session.views`` node of ``graph`` runs on each view.
+
+    Its ``view_graph`` parameter loaded (a built-in name or a JSON file) with the
+    session's reference plane applied, as the aggregate itself does: the session
+    panel's Process runs exactly this, view by view.
+    """
+    from fringescan.plugins.builtin import apply_reference_plane
+
+    node = aggregate_node(graph)
+    if node is None:
+        raise ValueError("the graph has no session.views node")
+    template = _view_graph(graph.params(node)["view_graph"], graph.registry)
+    if manifest is not None:
+        apply_reference_plane(template, manifest)
+    return template
+
+
+def model_graph(graph: Graph, session_path: str | os.PathLike) -> Graph:
+    """The part of a session graph after its ``session.views`` node, fed from the disk.
+
+    The aggregate is replaced by ``session.processed_views`` (same id, same ``views``
+    selection): what Process wrote is registered, meshed and saved with the graph's
+    own nodes and parameters. Nodes that do not depend on the views are left out.
+
+    Raises
+    ------
+    ValueError
+        No ``session.views`` node, or a node downstream takes its ``report``.
+    """
+    node = aggregate_node(graph)
+    if node is None:
+        raise ValueError("the graph has no session.views node")
+    links = graph.links
+    down: set[str] = set()
+    frontier = [node]
+    while frontier:
+        n = frontier.pop()
+        for src, dst in links:
+            d = dst.split(".", 1)[0]
+            if src.split(".", 1)[0] == n and d not in down:
+                down.add(d)
+                frontier.append(d)
+    needed = set(down)
+    frontier = list(down)
+    while frontier:  # what the downstream nodes also take (other sources, parameters)
+        n = frontier.pop()
+        for src, dst in links:
+            s = src.split(".", 1)[0]
+            if dst.split(".", 1)[0] == n and s != node and s not in needed:
+                needed.add(s)
+                frontier.append(s)
+    bad = [dst for src, dst in links if src == f"{node}.report" and dst.split(".")[0] in needed]
+    if bad:
+        raise ValueError(f"{', '.join(bad)} take(s) {node}.report, which only a processing "
+                         "run makes; link it to the views only")
+    g = Graph.from_dict(graph.to_dict(), registry=graph.registry)
+    views = g.params(node)["views"]
+    for n in list(g.node_ids):
+        if n not in needed:
+            g.remove_node(n)
+    g.add_node("session.processed_views", {"path": os.fspath(session_path), "views": views},
+               node_id=node)
+    for src, dst in links:
+        if src.split(".", 1)[0] == node and dst.split(".", 1)[0] in needed:
+            g.connect(src, dst)
+    for ref in graph.outputs:
+        if ref.split(".", 1)[0] in needed and ref not in g.outputs:
+            g.outputs.append(ref)
+    return g
+
+
+NODES = [SessionViewsProcessNode, SaveModelNode, ProcessedViewsNode]

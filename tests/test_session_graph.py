@@ -20,6 +20,7 @@ import pytest
 from fringescan.plugins.graph import Graph, GraphError, ResultCache
 from fringescan.plugins.registry import Registry, discover
 from fringescan.plugins.session_nodes import NODES as SESSION_NODES
+from fringescan.plugins.session_nodes import load_session_graph, model_graph
 
 HERE = Path(__file__).resolve().parent
 #: The kill campaign's small rig: 320x256 px, 8-bit projector, a sphere, 2 views 30 deg apart
@@ -74,25 +75,42 @@ def test_thesis_session_run_gives_the_panels_model(captured, tmp_path, with_sess
     from fringescan.app.cli import main
 
     kc = _campaign()
-    by_cli, by_graph = tmp_path / "cli", tmp_path / "graph"
+    by_cli, by_graph, by_parts = tmp_path / "cli", tmp_path / "graph", tmp_path / "parts"
     shutil.copytree(captured, by_cli)
     shutil.copytree(captured, by_graph)
     # the session panel's buttons: process, then stitch + mesh (depth 6 to stay fast)
     assert main(["process", str(by_cli), "--quiet"]) == 0
+    shutil.copytree(by_cli, by_parts)
     assert main(["stitch", str(by_cli), "--quiet"]) == 0
     # two views of a sphere cover under half of it: both paths told it is deliberately partial
     assert main(["mesh", str(by_cli), "--depth", "6", "--max-filled-share", "1"]) == 0
     assert main(["run", "thesis-session", "--quiet", "--set", f"views.path={by_graph}",
                  "--set", "mesh.depth=6", "--set", "model.max_filled_share=1"]) == 0
-    reg_cli = json.loads((by_cli / "model" / "registration.json").read_text())
-    reg_graph = json.loads((by_graph / "model" / "registration.json").read_text())
-    assert reg_graph["views"] == reg_cli["views"] == [0, 1]
-    assert reg_graph["angles_deg"] == reg_cli["angles_deg"] == [0.0, 30.0]
-    # POSE_TOL (1e-6 mm): two uninterrupted runs differ by ~3e-11, any real change by > 1e-3
-    assert kc.pose_difference(reg_graph, reg_cli) < kc.POSE_TOL
-    ok, max_mm, moved = kc.mesh_matches((by_graph / "model" / "mesh.ply").read_bytes(),
-                                        (by_cli / "model" / "mesh.ply").read_bytes())
-    assert ok, f"meshes differ: {max_mm} mm, {moved:.4%} of vertices moved"
+    # the panel's Stitch + mesh: the graph's own nodes after session.views, on the clouds
+    # that processing wrote (session.processed_views in its place)
+    g = load_session_graph(registry=with_session_nodes)
+    g.set_param("mesh", "depth", 6)
+    g.set_param("model", "max_filled_share", 1.0)
+    part = model_graph(g, by_parts)
+    assert [part.node_type(n) for n in part.topological_order()] == [
+        "session.processed_views", "stitch.register_views", "mesh.poisson",
+        "session.save_model"]
+    assert sorted(part.links) == sorted(g.links)
+    part.execute()
+    regs = {d.name: json.loads((d / "model" / "registration.json").read_text())
+            for d in (by_cli, by_graph, by_parts)}
+    reg_cli = regs["cli"]
+    for name in ("graph", "parts"):
+        assert regs[name]["views"] == reg_cli["views"] == [0, 1]
+        assert regs[name]["angles_deg"] == reg_cli["angles_deg"] == [0.0, 30.0]
+        # the same prior groups as `stitch` (one turntable pass)
+        assert regs[name]["groups"] == reg_cli["groups"] == ["pass 0", "pass 0"]
+        # POSE_TOL (1e-6 mm): two uninterrupted runs differ by ~3e-11, a real change > 1e-3
+        assert kc.pose_difference(regs[name], reg_cli) < kc.POSE_TOL, name
+        ok, max_mm, moved = kc.mesh_matches(
+            (tmp_path / name / "model" / "mesh.ply").read_bytes(),
+            (by_cli / "model" / "mesh.ply").read_bytes())
+        assert ok, f"{name}: meshes differ: {max_mm} mm, {moved:.4%} of vertices moved"
     # the per-view results are those `process` writes, bit for bit (same graph, same frames)
     for v in (0, 1):
         a = (by_cli / f"view_{v:03d}" / "results" / "points.ply").read_bytes()
@@ -118,6 +136,9 @@ def test_views_aggregate_states_cache_and_metadata(captured, tmp_path):
     assert views["views"] == [0, 1] and views["angles_deg"] == [0.0, 30.0]
     assert [c.name for c in views["clouds"]] == ["view 0", "view 1"]
     assert views["prior_poses"].shape == (2, 4, 4)
+    # the priors as `fringescan stitch` reads them: one turntable pass
+    assert views["groups"] == ["pass 0", "pass 0"] and views["passes"] == [0, 0]
+    np.testing.assert_array_equal(np.stack(views["priors"]), views["prior_poses"])
     # the prior of view 1 is a 30 degree turn (rotation angle from the trace)
     rot = views["prior_poses"][1][:3, :3] @ views["prior_poses"][0][:3, :3].T
     assert np.degrees(np.arccos((np.trace(rot) - 1) / 2)) == pytest.approx(30.0, abs=1e-9)
@@ -195,3 +216,44 @@ def test_cli_run_refuses_a_missing_session_folder(tmp_path, with_session_nodes, 
                  f"views.path={tmp_path / 'nowhere'}"]) == 2
     err = capsys.readouterr().err
     assert err.startswith("fringescan: error: ") and "no session.json" in err
+
+
+def test_model_graph_keeps_what_follows_the_views_and_refuses_slips(tmp_path):
+    reg = _registry()
+    g = load_session_graph(registry=reg)
+    g.set_param("views", "views", "0, 2")
+    g.set_param("register", "voxel_mm", 2.0)
+    g.add_node("session.views", node_id="other")  # a second aggregate: which one is unclear
+    with pytest.raises(ValueError, match="2 session.views nodes \\(views, other\\)"):
+        model_graph(g, tmp_path)
+    g.remove_node("other")
+    # a node that does not depend on the views is left out of Stitch + mesh
+    g.add_node("source.session_view", node_id="lonely")
+    part = model_graph(g, tmp_path)
+    assert "lonely" not in part.node_ids
+    assert part.node_type("views") == "session.processed_views"
+    assert part.params("views") == {"path": str(tmp_path), "views": "0, 2"}
+    assert part.params("register")["voxel_mm"] == 2.0
+    assert part.outputs == ["model.path"]  # views.report only a processing run makes
+    # the source refuses a folder that is not a session, by name
+    with pytest.raises(GraphError, match="is not a session folder"):
+        part.execute()
+    bare = Graph(registry=reg)
+    with pytest.raises(ValueError, match="has no session.views node"):
+        model_graph(bare, tmp_path)
+
+
+def test_views_aggregate_writes_a_two_camera_sessions_views(tmp_path):
+    """Both cameras' views are measured into their results (as `stereo process`): a run that
+    asks for nothing written is refused by name, before anything is measured."""
+    from fringescan.app.cli import main
+
+    session = tmp_path / "two"
+    assert main(["stereo", "scan", str(session), "--object", "sphere", "--camera-size",
+                 "160x128", "--protocol", "fast-4step", "--views", "2", "--quiet"]) == 0
+    g = Graph(registry=_registry())
+    g.add_node("session.views", {"path": str(session), "write": False}, node_id="views")
+    with pytest.raises(GraphError, match="two-camera session's views are measured into their "
+                                         "results/points.ply .*set 'write results' on"):
+        g.execute()
+    assert not (session / "view_000" / "results" / "points.ply").exists()
