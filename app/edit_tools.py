@@ -164,15 +164,19 @@ class EditTools(QWidget):
         self._capture_originals()
         vp = self.viewport
         kept = total = 0
+        redrawn = False
         for name, (pts, scal) in self._originals.items():
             keep = ce.apply_edits(pts, self.edits)
             kept += int(keep.sum())
             total += len(pts)
+            if keep.all() and name in vp._data and vp.dataset(name).n_points == len(pts):
+                continue  # drawn whole already: re-adding 12 clouds stalls the event loop
             vp.show_cloud(name, pts[keep], {k: v[keep] for k, v in scal.items()
                                             if np.asarray(v).shape[:1] == (len(pts),)},
                           render=False)
-        if vp.plotter is not None:
-            vp.plotter.render()
+            redrawn = True
+        if redrawn:
+            vp.render_soon()
         what = ", ".join(_DESCRIBE[e["op"]] for e in self.edits) or "no edits"
         text = what + (f"; {kept:,} of {total:,} shown points kept" if total else "")
         if save and self.session_path is not None:

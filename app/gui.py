@@ -203,6 +203,7 @@ class MainWindow(QMainWindow):
         self.section_dock.raise_()
         self.images = ImageViews()
         self.editor = GraphEditor(registry=registry, document=_default_graph_document())
+        self.editor.prepare_result = graph_result_cloud  # the numpy part, on the run thread
         self.live = LivePreview()
         self.tabs = QTabWidget()
         self.tabs.addTab(self.viewport, "3D view")
@@ -755,34 +756,20 @@ class MainWindow(QMainWindow):
             self.statusBar().showMessage(self.session_panel.last_message, 20000)
 
     def _graph_run_finished(self, results: dict) -> None:
-        """Show the last cloud the graph produced, placed by the turntable like the views."""
-        import numpy as np
+        """Show the last cloud the graph produced, placed by the turntable like the views.
 
-        clouds = [outs["points"] for outs in results.values()
-                  if isinstance(outs.get("points"), dict) and "points" in outs["points"]]
-        if not clouds:
+        The numpy work (masks and thinning over up to 1.3 M points) was done on the
+        editor's run thread by :func:`graph_result_cloud` (``editor.prepare_result``),
+        so the GUI thread only places and draws the thinned points.
+        """
+        shown = self.editor.last_prepared or graph_result_cloud(results)
+        if shown is None:
             return
-        cloud = clouds[-1]
-        pts = np.asarray(cloud["points"], dtype=np.float64).reshape(-1, 3)
-        ok = np.all(np.isfinite(pts), axis=1)
-        if cloud.get("valid") is not None:
-            ok &= np.asarray(cloud["valid"]).reshape(-1)
-        if cloud.get("normals") is not None:  # as the PLY writer keeps them
-            ok &= np.all(np.isfinite(np.asarray(cloud["normals"]).reshape(-1, 3)), axis=1)
-        # drawn thinned like the session's clouds: a quarter of the display budget
-        from fringescan.app.viewport import DISPLAY_BUDGET
-
-        every = max(1, int(np.ceil(int(ok.sum()) / (DISPLAY_BUDGET // 4))))
-        scal = {k: np.asarray(cloud[k]).reshape(-1)[ok][::every]
-                for k in ("intensity", "modulation") if cloud.get(k) is not None}
-        pts = pts[ok][::every]
+        pts, scal, every = shown["points"], shown["scalars"], shown["every"]
         session = self.images.session
         # Placed by the angle of the view the graph read (its source node's frames), never by
         # the ring's selection: a graph run on view 3 with view 0 selected drew a ghost head.
-        frames = next((o["frames"] for o in results.values()
-                       if isinstance(o.get("frames"), dict) and "angle_deg" in o["frames"]),
-                      None)
-        if session is not None and frames is not None:
+        if session is not None and shown["angle_deg"] is not None:
             from fringescan.app.viewport import cloud_in_object_frame
             from fringescan.processing.session import SessionError
 
@@ -791,11 +778,11 @@ class MainWindow(QMainWindow):
             except SessionError:  # e.g. a two-camera calibration without the projector
                 cal = None
             if cal is not None and cal.turntable_axis_point is not None:
-                pts = cloud_in_object_frame(pts, float(frames["angle_deg"] or 0.0),
+                pts = cloud_in_object_frame(pts, shown["angle_deg"],
                                             cal.turntable_axis_point,
                                             cal.turntable_axis_direction)
         self.viewport.show_cloud("graph_result", pts, scal)
-        self.statusBar().showMessage(f"graph result: {int(ok.sum())} points"
+        self.statusBar().showMessage(f"graph result: {shown['n_valid']} points"
                                      + (f" (every {every}th shown)" if every > 1 else ""), 10000)
 
     def run_overrides(self) -> dict:
@@ -1019,6 +1006,46 @@ class MainWindow(QMainWindow):
 
 
 # --------------------------------------------------------------------------- entry points
+
+
+def graph_result_cloud(results: dict) -> dict | None:
+    """The cloud a graph run drew, ready to show: its valid points thinned for the viewport.
+
+    Run on the editor's run thread (``GraphEditor.prepare_result``) so the GUI thread
+    does none of the numpy work. Returns None when no node produced a cloud, else a dict
+    with ``points`` ((M, 3) float64, valid and finite only, every ``every``-th),
+    ``scalars`` (intensity and modulation alike), ``n_valid`` (points before thinning),
+    ``every`` and ``angle_deg`` (the turntable angle of the frames the graph read, 0 when
+    their angle is unknown, None when no node read frames).
+    """
+    import numpy as np
+
+    from fringescan.app.viewport import DISPLAY_BUDGET
+
+    clouds = [outs["points"] for outs in results.values()
+              if isinstance(outs, dict) and isinstance(outs.get("points"), dict)
+              and "points" in outs["points"]]
+    if not clouds:
+        return None
+    cloud = clouds[-1]
+    pts = np.asarray(cloud["points"], dtype=np.float64).reshape(-1, 3)
+    ok = np.all(np.isfinite(pts), axis=1)
+    if cloud.get("valid") is not None:
+        ok &= np.asarray(cloud["valid"]).reshape(-1)
+    if cloud.get("normals") is not None:  # as the PLY writer keeps them
+        ok &= np.all(np.isfinite(np.asarray(cloud["normals"]).reshape(-1, 3)), axis=1)
+    # drawn thinned like the session's clouds: a quarter of the display budget
+    n_valid = int(ok.sum())
+    every = max(1, int(np.ceil(n_valid / (DISPLAY_BUDGET // 4))))
+    scal = {k: np.asarray(cloud[k]).reshape(-1)[ok][::every]
+            for k in ("intensity", "modulation") if cloud.get(k) is not None}
+    frames = next((o["frames"] for o in results.values()
+                   if isinstance(o, dict) and isinstance(o.get("frames"), dict)
+                   and "angle_deg" in o["frames"]), None)
+    return {"points": pts[ok][::every], "scalars": scal, "n_valid": n_valid, "every": every,
+            "angle_deg": None if frames is None else float(frames["angle_deg"] or 0.0)}
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run the application: ``main(["project.fsproj"])``; returns the exit status."""
     t0 = time.perf_counter()
@@ -1055,3 +1082,4 @@ def main(argv: list[str] | None = None) -> int:
 
 if __name__ == "__main__":  # pragma: no cover
     sys.exit(main())
+

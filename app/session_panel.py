@@ -168,16 +168,18 @@ def default_graph_name(manifest: Mapping) -> str:
     return "fft-single" if method == "fft" else "thesis-sculpture"
 
 
-def view_states(session_path: str | os.PathLike) -> dict[int, str]:
+def view_states(session_path: str | os.PathLike, session: Any = None) -> dict[int, str]:
     """``{view index: "missing" | "captured" | "processed" | "flagged"}`` of a session folder.
 
     A view counts as missing while any of its frames is absent, whatever its
     manifest says (an interrupted capture); a processed view whose stored quality
-    names a problem (empty or mostly invalid) is "flagged".
+    names a problem (empty or mostly invalid) is "flagged". ``session``: the
+    session already opened from ``session_path`` (opening repairs the status from
+    the disk, about 1,400 stat calls for 12 views: done once, not per question).
     """
     from fringescan.processing.session import Session
 
-    s = Session.open(session_path)
+    s = session if session is not None else Session.open(session_path)
     out = {}
     for v in s.views:
         status = v.get("status", "missing")
@@ -216,7 +218,7 @@ def frame_range_text(names: list[str]) -> str:
     return "frames " + ", ".join(names[:3]) + (f", ... {names[-1]}" if len(names) > 3 else "")
 
 
-def view_reasons(session_path: str | os.PathLike) -> dict[int, str]:
+def view_reasons(session_path: str | os.PathLike, session: Any = None) -> dict[int, str]:
     """Why each view is in its state, in words, with the frame counts.
 
     ``"view 3: 12 of 24 frames missing (frames 0012..0023)"``, ``"view 5: refused - only
@@ -226,8 +228,8 @@ def view_reasons(session_path: str | os.PathLike) -> dict[int, str]:
     from fringescan.plugins.builtin import quality_text
     from fringescan.processing.session import Session
 
-    s = Session.open(session_path)
-    states = view_states(session_path)
+    s = session if session is not None else Session.open(session_path)
+    states = view_states(session_path, s)
     text = quality_text
     from fringescan.processing.stereo import is_two_camera_manifest
 
@@ -554,7 +556,7 @@ def _process_two_camera_views(session_path: str | os.PathLike, views: list[int],
                   "quality": dict(r["quality"]),
                   # the line `stereo process` prints, without its "view N: " (the ring adds it)
                   "quality_text": re.sub(r"^view \d+: ", "", r["quality_text"]),
-                  "problem": r["problem"], "maps": {}}
+                  "problem": r["problem"], "maps": r.get("maps", {})}
         if on_view is not None:
             on_view(v, out[v])
     progress.update(1.0, f"processed {len(views)} views (two cameras)")
@@ -1241,9 +1243,9 @@ class SessionPanel(QWidget):
         self.folder.setText(self.session_path)
         # views off the turntable (a pose, a cloud, no angle) sit at 0 on the ring
         self.ring.set_views({int(v["index"]): float(v.get("angle_deg") or 0.0) for v in s.views},
-                            view_states(path),
+                            view_states(path, s),
                             {int(v["index"]): int(v.get("pass", 0)) for v in s.views})
-        self.ring.reasons = view_reasons(path)
+        self.ring.reasons = view_reasons(path, s)
         proto = s.manifest.get("protocol", {}).get("name")
         if proto:
             self.protocol.setCurrentText(proto)

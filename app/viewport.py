@@ -417,10 +417,14 @@ class Viewport(QWidget):
         fires with the names once all are drawn (``block=True``: read here and
         return when drawn). Returns the names that will be shown (``view_NNN``).
         """
-        from fringescan.processing.session import Session
+        from fringescan.processing.session import Session, SessionError
 
         s = Session.open(session_path)
-        calib = s.calibration
+        try:
+            calib = s.calibration
+            axis = (calib.turntable_axis_point, calib.turntable_axis_direction)
+        except SessionError:  # e.g. two cameras, no projector calibrated: camera 1's frame
+            axis = (None, None)
         poses = _registered_poses(session_path)
         jobs = []
         for v in s.views:
@@ -428,7 +432,7 @@ class Viewport(QWidget):
             if ply.is_file():
                 jobs.append(_ViewJob(f"view_{int(v['index']):03d}", ply,
                                      float(v.get("angle_deg") or 0.0),
-                                     calib.turntable_axis_point, calib.turntable_axis_direction,
+                                     *axis,
                                      pose=poses.get(int(v["index"]))))
         total = sum(_ply_vertex_count(j.path) for j in jobs)
         every = max(1, int(np.ceil(total / max(int(budget), 1))))

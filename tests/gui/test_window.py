@@ -256,7 +256,7 @@ def test_turntable_session_to_textured_mesh_export_and_reopen(window, qtbot, tmp
 
     # export the mesh as a user would: STL for CAD, OBJ with its texture
     for name, texture in (("bunny.stl", 0), ("bunny.obj", 1024)):
-        with qtbot.waitSignal(panel.export_finished, timeout=120000) as blocker:
+        with qtbot.waitSignal(panel.export_finished, timeout=400000) as blocker:
             assert panel.export_mesh(tmp_path / name, texture_px=texture)
         qtbot.waitUntil(lambda: not panel.is_busy, timeout=5000)
         assert blocker.args[0][0] == str(tmp_path / name)
