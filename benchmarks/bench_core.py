@@ -48,11 +48,16 @@ _FLUSH: np.ndarray | None = None
 
 
 def flush_caches() -> None:
-    """Write 2x the last-level cache, so a timed kernel finds none of its data cached."""
+    """Read 2x the last-level cache, so a timed kernel finds none of its data cached.
+
+    Read, not written: a written buffer leaves the cache full of dirty lines, and
+    the timed kernel would then pay for writing back up to 32 MB that are not its
+    own (triangulation came out 1.3x slower so); clean lines are dropped for free.
+    """
     global _FLUSH
     if _FLUSH is None:
-        _FLUSH = np.empty(2 * last_level_cache_bytes() // 8)
-    _FLUSH.fill(1.0)
+        _FLUSH = np.ones(2 * last_level_cache_bytes() // 8)
+    float(_FLUSH.sum())
 
 
 def timeit(fn, repeat: int, cold: bool = False) -> Timing:
@@ -423,7 +428,9 @@ def kernels_at_the_floor(rng: np.random.Generator, u_p: np.ndarray, repeat: int)
     prj = PinholeModel.from_fov((1920, 1080), fx=3400.0, R=r_, t=t_)
     d = cam.rays(cam.pixel_grid())
     wall = d * (1100.0 / d[..., 2:])
-    coord = prj.project(wall)[..., 0]
+    # contiguous, as projector_from_phase writes it (a strided [..., 0] view would add a
+    # 0.8 ms copy that the production path never makes)
+    coord = np.ascontiguousarray(prj.project(wall)[..., 0])
     tri = triangulate(cam, prj, coord)
     err_mm = float(np.nanmax(np.abs(tri.points - wall)))
     rows.append(("triangulation (ray / projector plane)", timeit(

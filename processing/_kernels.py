@@ -320,18 +320,71 @@ def clip_flags_kernel(stack, high, low, use_high, use_low, out):  # pragma: no c
     """``out[r, c]`` True where any frame is ``>= high`` (if ``use_high``) or ``<= low``.
 
     One read of the stack and no (n, H, W) boolean temporary (``(stack >=
-    high).any(axis=0)`` writes and re-reads one).
+    high).any(axis=0)`` writes and re-reads one). ``high`` and ``low`` have the
+    stack's dtype for integer frames (:func:`clip_thresholds`), so the comparisons
+    run on the integers, vectorised, without a float conversion per sample.
     """
     n, H, W = stack.shape
     for r in prange(H):
+        acc = np.zeros(W, dtype=np.uint8)
+        _clip_row_flags(stack, r, high, low, use_high, use_low, acc)
         for col in range(W):
-            out[r, col] = False
-        for k in range(n):
-            row = stack[k, r]
-            for col in range(W):
-                v = row[col]
-                if (use_high and v >= high) or (use_low and v <= low):
-                    out[r, col] = True
+            out[r, col] = acc[col] != 0
+
+
+@njit(parallel=True, nogil=True, cache=True)
+def validity_kernel(stack, mod, min_mod, high, low, use_high, use_low,
+                    out):  # pragma: no cover - compiled
+    """``out = (mod >= min_mod) & ~clipped`` in one pass: see ``phase.validity_mask``.
+
+    The modulation test, the clipping flags of every frame and the final mask
+    are one sweep per row (the former numpy comparison, kernel and ``&= ~`` made
+    three passes and two (H, W) temporaries). NaN modulation is invalid.
+    """
+    n, H, W = stack.shape
+    for r in prange(H):
+        acc = np.zeros(W, dtype=np.uint8)
+        _clip_row_flags(stack, r, high, low, use_high, use_low, acc)
+        m = mod[r]
+        for col in range(W):
+            out[r, col] = (m[col] >= min_mod) & (acc[col] == 0)
+
+
+@njit(inline="always", nogil=True, cache=True)
+def _clip_row_flags(stack, r, high, low, use_high, use_low, acc):  # pragma: no cover - compiled
+    """``acc[c] |= frame[r, c] >= high`` / ``<= low`` over the frames, branch-free inside.
+
+    Four frames a sweep (one load and store of ``acc`` per four frames, as in
+    ``phase_kernel``); a test that is off compares against a threshold that no
+    value passes only through the flags, never through a sentinel value.
+    """
+    n = stack.shape[0]
+    W = stack.shape[2]
+    hi_on = np.uint8(1 if use_high else 0)
+    lo_on = np.uint8(1 if use_low else 0)
+    if hi_on == 0 and lo_on == 0:
+        return
+    k = 0
+    while k + 4 <= n:
+        r0 = stack[k, r]
+        r1 = stack[k + 1, r]
+        r2 = stack[k + 2, r]
+        r3 = stack[k + 3, r]
+        for col in range(W):
+            v0 = r0[col]
+            v1 = r1[col]
+            v2 = r2[col]
+            v3 = r3[col]
+            h = (v0 >= high) | (v1 >= high) | (v2 >= high) | (v3 >= high)
+            lw = (v0 <= low) | (v1 <= low) | (v2 <= low) | (v3 <= low)
+            acc[col] |= (np.uint8(h) & hi_on) | (np.uint8(lw) & lo_on)
+        k += 4
+    while k < n:
+        row = stack[k, r]
+        for col in range(W):
+            v = row[col]
+            acc[col] |= (np.uint8(v >= high) & hi_on) | (np.uint8(v <= low) & lo_on)
+        k += 1
 
 
 # --------------------------------------------------------------------------- organised clouds
@@ -465,14 +518,17 @@ def _bracket_count(x, c, r):  # pragma: no cover - compiled
 def _bracket_compact(x, c, r, buf, pos):  # pragma: no cover - compiled
     """Append the values of ``x`` in the bracket of :func:`_bracket_count` to ``buf``.
 
-    Starts at ``pos`` and returns the new end. One well-predicted branch: the
-    values in a bracket around the middle are a few per cent, in runs on a cloud.
+    Starts at ``pos`` and returns the new end. Branch-free: every value is stored
+    at ``pos`` and ``pos`` advances only past those in the bracket (the store
+    lands in the same cache line until it does), so the runs in and out of the
+    bracket on a cloud cost no mispredicted branches; ``buf`` needs one slot
+    beyond the last value kept (``buf`` is as long as the values of its block).
     """
+    last = buf.shape[0] - 1
     for i in range(x.shape[0]):
         q = x[i]
-        if abs(q - c) <= r:
-            buf[pos] = q
-            pos += 1
+        buf[min(pos, last)] = q
+        pos += np.int64(abs(q - c) <= r)
     return pos
 
 
@@ -662,6 +718,7 @@ def ray_plane_kernel(rays, coord, o_w, o_p, R, plane, k, parallel_cos,
     nx0 = plane[0] if k == 0 else 0.0
     ny0 = plane[1] if k == 0 else plane[3]
     nz0 = plane[2] if k == 0 else plane[4]
+    pc2 = parallel_cos * parallel_cos
     # Chunks of 256 pixels: the planar rays read by vector loads, the arithmetic
     # branch-free (selects, NaN where invalid) so it vectorises, the points interleaved
     # into the output after. The former per-pixel loop with early exits ran scalar (square
@@ -683,11 +740,13 @@ def ray_plane_kernel(rays, coord, o_w, o_p, R, plane, k, parallel_cos,
                 nz = nz0 - c
                 denom = nx0 * px + ny0 * py + nz * pz
                 num = nx0 * o_p[0] + ny0 * o_p[1] + nz * o_p[2]
-                n_norm = np.sqrt(nx0 * nx0 + ny0 * ny0 + nz * nz)
+                # |denom| > cos |n| squared on both sides: no square root per pixel (the
+                # division that remains and the square root were the compute floor)
+                n_sq = nx0 * nx0 + ny0 * ny0 + nz * nz
                 s = -num / denom
                 # c finite; the ray not parallel to the plane; in front of the camera and
                 # of the projector (the plane's half behind the projector is never lit)
-                ok = ((abs(c) <= FLOAT64_MAX) & (abs(denom) > parallel_cos * n_norm)
+                ok = ((abs(c) <= FLOAT64_MAX) & (denom * denom > pc2 * n_sq)
                       & (abs(s) <= FLOAT64_MAX) & (s > 0.0) & (o_p[2] + s * pz > 0.0))
                 res[0, j] = o_w[0] + s * dx if ok else nan
                 res[1, j] = o_w[1] + s * dy if ok else nan

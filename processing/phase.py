@@ -30,6 +30,7 @@ __all__ = [
     "PhaseResult",
     "butterworth_highpass",
     "butterworth_lowpass",
+    "clip_thresholds",
     "clipped_pixels",
     "detect_carrier",
     "phase_fft",
@@ -729,11 +730,47 @@ def validity_mask(
     min_modulation = float(min_modulation)
     if not min_modulation >= 0:
         raise ValueError(f"min_modulation must be >= 0, got {min_modulation}")
-    with np.errstate(invalid="ignore"):
-        mask = mod >= min_modulation
-    if saturation_level is not None or dark_level is not None:
-        mask &= ~clipped_pixels(stack, saturation_level, dark_level)
-    return mask
+    from fringescan.processing._kernels import validity_kernel
+
+    high, low, use_high, use_low = clip_thresholds(stack.dtype, saturation_level, dark_level)
+    out = np.empty(stack.shape[1:], dtype=bool)
+    validity_kernel(stack, np.ascontiguousarray(mod), min_modulation, high, low,
+                    use_high, use_low, out)
+    return out
+
+
+def clip_thresholds(dtype: np.dtype, saturation_level: float | None,
+                    dark_level: float | None) -> tuple:
+    """The clipping tests of a stack of ``dtype`` as the compiled kernels take them.
+
+    Returns ``(high, low, use_high, use_low)``. For integer frames ``v >= s`` is
+    ``v >= ceil(s)`` and ``v <= d`` is ``v <= floor(d)``, so the thresholds are
+    given in the frames' own dtype (the comparisons stay integer and vectorise):
+    a level above the dtype's range can never be reached (the test is dropped),
+    one below it always is (clamped to the range). Float frames keep float64
+    levels. A NaN level matches nothing, as ``v >= nan`` does.
+
+    Examples
+    --------
+    >>> clip_thresholds(np.dtype(np.uint8), 254.5, -3.0)
+    (np.uint8(255), np.uint8(0), True, False)
+    """
+    dtype = np.dtype(dtype)
+    use_high = saturation_level is not None and not np.isnan(saturation_level)
+    use_low = dark_level is not None and not np.isnan(dark_level)
+    high = float(saturation_level) if use_high else 0.0
+    low = float(dark_level) if use_low else 0.0
+    if not np.issubdtype(dtype, np.integer):
+        return np.float64(high), np.float64(low), use_high, use_low
+    info = np.iinfo(dtype)
+    hi = np.ceil(high)
+    lo = np.floor(low)
+    if hi > info.max:
+        use_high, hi = False, info.max
+    if lo < info.min:
+        use_low, lo = False, info.min
+    return (dtype.type(max(hi, info.min)), dtype.type(min(lo, info.max)), bool(use_high),
+            bool(use_low))
 
 
 def clipped_pixels(images: np.ndarray, saturation_level: float | None = None,
@@ -759,7 +796,8 @@ def clipped_pixels(images: np.ndarray, saturation_level: float | None = None,
 
     Notes
     -----
-    One compiled pass over the stack (``_kernels.clip_flags_kernel``).
+    One compiled pass over the stack (``_kernels.clip_flags_kernel``), comparing integer
+    frames as integers (:func:`clip_thresholds`).
 
     Examples
     --------
@@ -772,8 +810,6 @@ def clipped_pixels(images: np.ndarray, saturation_level: float | None = None,
     if stack.ndim != 3 or stack.shape[0] < 1:
         raise ValueError(f"images must be a stack (n, H, W), got shape {stack.shape}")
     out = np.empty(stack.shape[1:], dtype=bool)
-    high = 0.0 if saturation_level is None else float(saturation_level)
-    low = 0.0 if dark_level is None else float(dark_level)
-    clip_flags_kernel(stack, high, low, saturation_level is not None, dark_level is not None,
-                      out)
+    high, low, use_high, use_low = clip_thresholds(stack.dtype, saturation_level, dark_level)
+    clip_flags_kernel(stack, high, low, use_high, use_low, out)
     return out

@@ -626,3 +626,34 @@ def test_a_kernel_on_a_1_3_mp_stack_lets_a_python_thread_run():
     # numba's parallel launch lets other threads in during the parallel region even
     # without nogil (measured: 30-120 ticks on one thread), so this shows the property
     # the window needs; the nogil flag of every dispatcher is checked by the test above.
+
+
+@pytest.mark.parametrize("dtype", [np.uint8, np.uint16, np.int16, np.float32, np.float64])
+def test_validity_mask_equals_numpy_for_levels_off_the_integer_grid(dtype):
+    """Levels between integers, outside the dtype's range and NaN give numpy's answer."""
+    from fringescan.processing.phase import clipped_pixels, validity_mask
+
+    rng = np.random.default_rng(4)
+    lo_v, hi_v = (-200, 200) if dtype == np.int16 else (0, 255)
+    stack = rng.integers(lo_v, hi_v + 1, (7, 19, 41)).astype(dtype)
+    mod = rng.uniform(0, 50, stack.shape[1:])
+    mod[3, 3] = np.nan  # NaN modulation is never valid
+    for sat, dark in ((250.5, 3.5), (254.0, None), (None, 0.0), (1e9, -1e9), (-1e9, 1e9),
+                      (float("nan"), 2.0), (None, None)):
+        ref_clip = np.zeros(stack.shape[1:], bool)
+        with np.errstate(invalid="ignore"):
+            if sat is not None:
+                ref_clip |= (stack >= sat).any(axis=0)
+            if dark is not None:
+                ref_clip |= (stack <= dark).any(axis=0)
+            ref = (mod >= 20.0) & ~ref_clip
+        assert np.array_equal(clipped_pixels(stack, sat, dark), ref_clip), (sat, dark)
+        got = validity_mask(stack, mod, min_modulation=20.0, saturation_level=sat,
+                            dark_level=dark)
+        assert np.array_equal(got, ref), (sat, dark)
+    # a strided (non-contiguous) stack and modulation give the same answer
+    got = validity_mask(stack[:, ::2, ::3], mod[::2, ::3], min_modulation=20.0,
+                        saturation_level=250.5, dark_level=3.5)
+    ref = (mod[::2, ::3] >= 20.0) & ~((stack[:, ::2, ::3] >= 250.5)
+                                      | (stack[:, ::2, ::3] <= 3.5)).any(axis=0)
+    assert np.array_equal(got, ref)
