@@ -1284,7 +1284,10 @@ class SessionPanel(QWidget):
         for b in self._work_buttons():
             b.setEnabled(False)
         self.cancel_button.setEnabled(True)
-        self.progress.setValue(0)
+        # In a later turn: QProgressBar.setValue repaints the window synchronously, and
+        # with the 3D view that is a full frame (43 ms with llvmpipe) in this turn, on
+        # top of starting the worker and the render of what the buttons changed.
+        QTimer.singleShot(0, lambda: self.progress.setValue(0) if self._worker is w else None)
         self.busy_changed.emit(True)
         w.start()
         return True

@@ -24,7 +24,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from PySide6.QtCore import QThread, QTimer, Signal
+from PySide6.QtCore import Qt, QThread, QTimer, Signal
 from PySide6.QtWidgets import (
     QCheckBox,
     QComboBox,
@@ -182,6 +182,8 @@ class Viewport(QWidget):
         self._render_timer.setSingleShot(True)
         self._render_timer.setInterval(0)
         self._render_timer.timeout.connect(self._render_now)
+        self._frames = 0  # VTK frames drawn (any cause: render(), the widget's paints)
+        self._render_asked_at = -1
         self.warmed = False  # the first frames (shader compilation) are drawn
         self._warm_tries = 0
         self._data: dict[str, Any] = {}  # name -> pyvista dataset shown
@@ -210,6 +212,11 @@ class Viewport(QWidget):
         reset.clicked.connect(self.reset_view)
         self.info = QLabel("pick a point (right click) to read its coordinates")
         self.info.setWordWrap(True)
+        # Two lines high whatever it says: a note that wrapped to one more line shrank the
+        # 3D view, and every resize of the OpenGL widget is a full frame (59 ms with
+        # llvmpipe) in the middle of the work. Longer text shows whole in the tooltip.
+        self.info.setFixedHeight(2 * self.info.fontMetrics().lineSpacing() + 4)
+        self.info.setAlignment(Qt.AlignLeft | Qt.AlignTop)
         bar = QHBoxLayout()
         bar.addWidget(QLabel("colour"))
         bar.addWidget(self.color_by)
@@ -229,12 +236,19 @@ class Viewport(QWidget):
 
     def render_soon(self) -> None:
         """Draw a frame in the next turn of the event loop (requests in one turn: one frame)."""
-        if self.plotter is not None and not self._render_timer.isActive():
-            self._render_timer.start()
+        if self.plotter is not None:
+            # the frame count when the latest request came: a frame drawn after it (a paint
+            # of the widget, an explicit render) already shows every change made before it
+            self._render_asked_at = self._frames
+            if not self._render_timer.isActive():
+                self._render_timer.start()
 
     def _render_now(self) -> None:
-        if self.plotter is not None:
+        if self.plotter is not None and self._frames <= self._render_asked_at:
             self.plotter.render()
+
+    def _count_frame(self, *_args: Any) -> None:
+        self._frames += 1
 
     # ----------------------------------------------------------------- lifetime
     def ensure_interactor(self) -> Any:
@@ -259,6 +273,9 @@ class Viewport(QWidget):
             self._placeholder = None
             # VTK's default keys are replaced by VIEW_KEYS (module docstring of VIEW_KEYS)
             self.plotter.interactor.installEventFilter(self)
+            # A paint of the widget (Qt asks for one after some layout and repaint events)
+            # renders the scene too: counted, so a coalesced render after it is skipped.
+            self.plotter.ren_win.AddObserver("EndEvent", self._count_frame)
             self.plotter.enable_point_picking(callback=self._on_pick, show_message=False,
                                               use_picker=True, left_clicking=False,
                                               show_point=False)
@@ -484,19 +501,21 @@ class Viewport(QWidget):
         self.show_cloud(name, pts, scalars, render=False)  # hidden if the box is unticked
         if name in self._pending:
             self._pending.remove(name)
-        # One render per view: each uploads one view's points, so no single frame stalls
-        # the window as drawing all of them at once would (VBO upload plus the frame).
+        # One frame per view: each uploads one view's points, so no single frame stalls
+        # the window as drawing all of them at once would (VBO upload plus the frame). The
+        # frame comes in the next turn (render_soon), not in this one that built the actor:
+        # the two together were one stall of 90-130 ms with llvmpipe on a busy machine.
         if not self._pending:
             self._loader = None
             if self._first_cloud:
                 self._auto_camera()
             else:
-                self.plotter.render()
+                self.render_soon()
             self.clouds_shown.emit(sorted(n for n in self._data if n.startswith("view_")))
         elif self._first_cloud and len(self._pending) == len(self._expected) - 1:
             self._auto_camera()  # frame the first view; the last one frames them all
         else:
-            self.plotter.render()
+            self.render_soon()
 
     @property
     def is_loading(self) -> bool:
@@ -557,6 +576,7 @@ class Viewport(QWidget):
         if built["filled"] is not None:
             note += (f"; {built['n_filled']:,} filled (not measured) triangles in salmon")
         self.info.setText(note)
+        self.info.setToolTip(note)
         QTimer.singleShot(0, lambda: self._overlay_loaded(name, built))
 
     def _overlay_loaded(self, name: str, built: dict) -> None:
@@ -887,6 +907,7 @@ class Viewport(QWidget):
         text = best[1] if best else "nothing shown"
         self.pick_text = text
         self.info.setText(text)
+        self.info.setToolTip(text)
         if best is not None and self.plotter is not None:
             # a small cross-hair dot where the reading was taken (replaced by the next pick)
             self.plotter.add_points(best[3][None], color="#ff00ff", point_size=14,

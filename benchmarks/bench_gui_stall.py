@@ -39,6 +39,13 @@ from pathlib import Path
 PHASES = ("capture", "process+draw", "graph run", "stitch+mesh+draw")
 
 
+def _settle(app, seconds: float = 0.3) -> None:
+    """Run the event loop a moment: a tab switch draws its first frame before the next
+    phase is measured, as a user clicks the tab and then the button."""
+    t0 = time.perf_counter()
+    _wait(app, lambda: time.perf_counter() - t0 > seconds, seconds + 5, "settling")
+
+
 def _wait(app, done, timeout_s: float, what: str) -> None:
     """Run the event loop (``exec``, as a user's window does) until ``done()``, else fail."""
     from PySide6.QtCore import QEventLoop, QTimer
@@ -195,12 +202,14 @@ def _one_run(app, folder: Path, views: int, times: CallbackTimes | None) -> list
     if failed:
         raise RuntimeError(f"processing failed: {failed.args[0]}")
     w.tabs.setCurrentIndex(2)
+    _settle(app)
     ran, run_failed = _Flag(w.editor.run_finished), _Flag(w.editor.run_failed)
     phase("graph run", w.editor.run_button.click, lambda: ran or run_failed, 300)
     if run_failed:
         raise RuntimeError(f"graph run failed: {run_failed.args[0]}")
     w.viewport.remove("graph_result")
     w.tabs.setCurrentIndex(0)
+    _settle(app)
     meshed, shown = _Flag(panel.model_finished), _Flag(w.viewport.model_shown)
     phase("stitch+mesh+draw", panel.model_button.click, lambda: (meshed and shown) or failed,
           900)

@@ -115,6 +115,7 @@ def test_turntable_session_to_textured_mesh_export_and_reopen(window, qtbot, tmp
     w.images.frame.setValue(8)  # a 128 px fringe of the captured view, with its histogram
     w.screenshot(shots / "session.png")
     w.tabs.setCurrentIndex(0)
+    qtbot.wait(300)  # the tab's first frame is the switch's, not the processing's
 
     meter = StallMeter()
     meter.start()
@@ -180,6 +181,7 @@ def test_turntable_session_to_textured_mesh_export_and_reopen(window, qtbot, tmp
     w.screenshot(shots / "images.png")
     # the default graph, run from the editor's button on the open session's selected view
     w.tabs.setCurrentIndex(2)
+    qtbot.wait(300)  # as a user clicks the tab, then Run
     meter = StallMeter()
     meter.start()
     with qtbot.waitSignal(w.editor.run_finished, timeout=60000):
@@ -208,6 +210,7 @@ def test_turntable_session_to_textured_mesh_export_and_reopen(window, qtbot, tmp
 
     # stitch + mesh from the panel: the textured mesh in the viewport
     w.tabs.setCurrentIndex(0)
+    qtbot.wait(300)  # the tab's first frame (and the removed cloud's) before Stitch + mesh
     meter = StallMeter()
     meter.start()
     with qtbot.waitSignal(panel.model_finished, timeout=400000) as blocker:
