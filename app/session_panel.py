@@ -1249,6 +1249,11 @@ class SessionPanel(QWidget):
         proto = s.manifest.get("protocol", {}).get("name")
         if proto:
             self.protocol.setCurrentText(proto)
+        dev = s.manifest.get("device", {})
+        if dev.get("kind") == "virtual-rig" and isinstance(dev.get("object"), str):
+            # what the session shows, not the last choice for a new one (a resumed capture
+            # uses the session's own rig whatever the box says)
+            self.object.setCurrentText(dev["object"])
         self.session_changed.emit(self.session_path)
 
     def selected_view(self) -> int | None:

@@ -98,6 +98,7 @@ def test_both_cameras_frames_maps_and_the_rig(window, qtbot, stereo_session, sho
     w = window
     session = Session.open(root)
     w.open_session(root)
+    assert w.session_panel.object.currentText() == "sphere"  # the session's, not "bunny"
     w.tabs.setCurrentIndex(TAB_IMAGES)
     qtbot.waitUntil(lambda: w.images.session is not None and w.images.isVisible(),
                     timeout=10000)
