@@ -322,7 +322,7 @@ def _two_camera_view(path: str, view: int, progress: Progress,
     ``fringescan stitch`` reads it: ``(report row, ViewCloud or None)``."""
     import re
 
-    from fringescan.processing.registration import ViewCloud
+    from fringescan.processing.registration import view_cloud_from_ply
     from fringescan.processing.session import SessionError, read_ply
     from fringescan.processing.stereo import process_stereo_view
 
@@ -335,15 +335,7 @@ def _two_camera_view(path: str, view: int, progress: Progress,
            "why": r["problem"] or "", "quality": text, "n_points": r["n_points"]}
     if r["problem"] or not r["path"]:
         return row, None
-    ply = read_ply(r["path"])
-    pts = np.stack([ply["x"], ply["y"], ply["z"]], axis=1).astype(np.float64)
-    nrm = (np.stack([ply["nx"], ply["ny"], ply["nz"]], axis=1).astype(np.float64)
-           if "nx" in ply else None)
-    col = None
-    if "intensity" in ply:
-        g = np.clip(ply["intensity"].astype(np.float64) / full_scale, 0.0, 1.0)
-        col = np.repeat(g[:, None], 3, axis=1)
-    return row, ViewCloud(pts, nrm, col, name=f"view {view}")
+    return row, view_cloud_from_ply(read_ply(r["path"]), full_scale, name=f"view {view}")
 
 
 def _session_priors(session: Any, indices: list[int], angles: list[float],

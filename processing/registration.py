@@ -51,6 +51,7 @@ __all__ = [
     "register_views",
     "transform_points",
     "turntable_poses",
+    "view_cloud_from_ply",
 ]
 
 
@@ -228,6 +229,19 @@ class ViewCloud:
             self.normals = self.normals[keep]
         if self.colors is not None:
             self.colors = np.clip(self.colors[keep], 0.0, 1.0)
+
+
+def view_cloud_from_ply(ply: dict, full_scale: float, name: str = "") -> ViewCloud:
+    """A view's PLY (``session.read_ply``: x, y, z, optional nx, ny, nz and intensity) as a
+    :class:`ViewCloud`, the intensity as grey colours over ``full_scale`` camera codes."""
+    pts = np.stack([ply["x"], ply["y"], ply["z"]], axis=1).astype(np.float64)
+    nrm = (np.stack([ply["nx"], ply["ny"], ply["nz"]], axis=1).astype(np.float64)
+           if "nx" in ply else None)
+    col = None
+    if "intensity" in ply:
+        g = np.clip(ply["intensity"].astype(np.float64) / float(full_scale), 0.0, 1.0)
+        col = np.repeat(g[:, None], 3, axis=1)
+    return ViewCloud(pts, nrm, col, name=name)
 
 
 def _label(name: str) -> str:
@@ -1334,16 +1348,9 @@ def read_session_views(session: Any) -> dict:
             if not path.is_file():
                 missing.append(str(v["index"]))
                 continue
-            ply = read_ply(path)
             full_scale = float(2 ** int(session.camera_bit_depth) - 1)
-            pts = np.stack([ply["x"], ply["y"], ply["z"]], axis=1).astype(np.float64)
-            nrm = (np.stack([ply["nx"], ply["ny"], ply["nz"]], axis=1).astype(np.float64)
-                   if "nx" in ply else None)
-            col = None
-            if "intensity" in ply:
-                g = np.clip(ply["intensity"].astype(np.float64) / full_scale, 0.0, 1.0)
-                col = np.repeat(g[:, None], 3, axis=1)
-            clouds.append(ViewCloud(pts, nrm, col, name=f"view {v['index']}"))
+            clouds.append(view_cloud_from_ply(read_ply(path), full_scale,
+                                              name=f"view {v['index']}"))
         a = v.get("angle_deg")
         angles.append(None if a is None else float(a))
         indices.append(int(v["index"]))
