@@ -240,11 +240,16 @@ def test_ctrl_c_prints_one_line_and_exits_130(tmp_path, command, meshed_session)
             "mesh": ["mesh", str(s), "--depth", "8", "--max-filled-share", "1"],
             "export": ["export", str(s), "--format", "step", "--step-triangles", "20000"]}
     before = {p: p.read_bytes() for p in s.rglob("*") if p.is_file()}
-    p = subprocess.Popen([sys.executable, "-m", "fringescan"] + args[command],
-                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    time.sleep(2.5)  # past the imports, inside the work
-    p.send_signal(signal.SIGINT)
-    out, err = p.communicate(timeout=120)
+    for delay in (2.5, 6.0):
+        p = subprocess.Popen([sys.executable, "-m", "fringescan"] + args[command],
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        time.sleep(delay)  # past the imports, inside the work
+        p.send_signal(signal.SIGINT)
+        out, err = p.communicate(timeout=120)
+        # -SIGINT: the interrupt came while Python was still importing (a loaded machine),
+        # before the command ran at all; once more, later
+        if p.returncode != -signal.SIGINT:
+            break
     if p.returncode == 0:
         pytest.skip(f"{command} finished before the interrupt")
     assert p.returncode == 130, err
