@@ -456,10 +456,11 @@ def kernels_at_the_floor(rng: np.random.Generator, u_p: np.ndarray, repeat: int)
     all_d = np.concatenate([dh.ravel(), dv.ravel()])
     med_ok = "equal" if finite_median(all_d) == ref_med else "DIFFERS"
     rows.append(("cleaning (jump filter + grazing, with normals)", timeit(
-        lambda: discontinuity_mask(pts), repeat, cold=True), 2 * 3 * 8 + 1,
-        "read float64 xyz twice, write bool: the exact median is needed before the first "
-        "decision and the 31 MB cloud does not stay in the cache beside the rest (keeping "
-        "the 2 float64 distances instead: 32 B > 24; with one read the floor is 0.51x)",
+        lambda: discontinuity_mask(pts), repeat, cold=True), 3 * 8 + 9 + 9 + 1,
+        "read float64 xyz, write each point's largest squared neighbour distance (float64) "
+        "and its grazing/finite flag, read them back and write bool: the exact median is "
+        "needed before the first decision, and the 31 MB cloud does not stay in the cache "
+        "(storing 9 B instead of reading the 24 B again; with one read the floor is 0.58x)",
         "np.partition median alone", timeit(lambda: all_d.copy().partition(all_d.size // 2),
                                             repeat, cold=True),
         f"{int((keep != ref_keep).sum())} pixels differ, median {med_ok}"))

@@ -390,29 +390,82 @@ def _clip_row_flags(stack, r, high, low, use_high, use_low, acc):  # pragma: no 
 # --------------------------------------------------------------------------- organised clouds
 @njit(inline="always", nogil=True, cache=True)
 def _deinterleave(p, v, dst):  # pragma: no cover - compiled
-    """Row ``v`` of an (H, W, 3) cloud into ``dst`` (3, W): x, y, z each contiguous."""
+    """Row ``v`` of a flat (H, 3W) cloud into ``dst`` (3, W): x, y, z each contiguous.
+
+    The cloud is passed as ``points.reshape(H, 3 * W)``: with the constant stride 3
+    of ``row[3 * u + j]`` LLVM vectorises the de-interleave (shuffles of whole
+    vectors), which it cannot do through the run-time stride of ``p[v, u, j]`` on an
+    (H, W, 3) array (that was a scalar load and store per value: 2 ms per 1.3 MP
+    cloud in and out, in cache, about half of the normals' time).
+    """
     row = p[v]
-    for u in range(row.shape[0]):
-        dst[0, u] = row[u, 0]
-        dst[1, u] = row[u, 1]
-        dst[2, u] = row[u, 2]
+    for u in range(dst.shape[1]):
+        dst[0, u] = row[3 * u]
+        dst[1, u] = row[3 * u + 1]
+        dst[2, u] = row[3 * u + 2]
+
+
+@njit(inline="always", nogil=True, cache=True)
+def _interleave(src, o, u0, u1):  # pragma: no cover - compiled
+    """``o[3u + j] = src[j, u]`` for ``u0 <= u < u1``: back into a flat (3W,) row."""
+    for u in range(u0, u1):
+        o[3 * u] = src[0, u]
+        o[3 * u + 1] = src[1, u]
+        o[3 * u + 2] = src[2, u]
+
+
+@njit(nogil=True, cache=True, fastmath={"afn", "arcp"})
+def _rsqrt_f32(q):  # pragma: no cover - compiled
+    """``1 / sqrt(q)`` to float32 precision (about 23 bits), as a float64.
+
+    Its own function for its own flags: ``afn``/``arcp`` let LLVM use the 8-lane
+    reciprocal square root estimate with a float32 Newton step; LLVM inlines it into
+    the caller's vector loop and keeps these flags on these instructions only (the
+    caller's float64 arithmetic stays IEEE). The caller refines the result.
+    """
+    return np.float64(np.float32(1.0) / np.sqrt(np.float32(q)))
+
+
+@njit(inline="always", nogil=True, cache=True, error_model="numpy")
+def _exact_normals(up, row, down, res):  # pragma: no cover - compiled
+    """Redo ``res[:, u]`` of :func:`normals_kernel` with the exact square root and
+    division where ``|c|^2`` is outside (1e-30, 1e30) (float32 would lose it)."""
+    for u in range(1, row.shape[1] - 1):
+        ax = row[0, u + 1] - row[0, u - 1]
+        ay = row[1, u + 1] - row[1, u - 1]
+        az = row[2, u + 1] - row[2, u - 1]
+        bx = down[0, u] - up[0, u]
+        by = down[1, u] - up[1, u]
+        bz = down[2, u] - up[2, u]
+        cx = ay * bz - az * by
+        cy = az * bx - ax * bz
+        cz = ax * by - ay * bx
+        nn = cx * cx + cy * cy + cz * cz
+        if (nn > 0.0) and (nn < np.inf) and not ((nn > 1e-30) and (nn < 1e30)):
+            inv = 1.0 / np.sqrt(nn)
+            g = -inv if cx * row[0, u] + cy * row[1, u] + cz * row[2, u] > 0.0 else inv
+            res[0, u] = cx * g
+            res[1, u] = cy * g
+            res[2, u] = cz * g
 
 
 @njit(parallel=True, nogil=True, cache=True, fastmath={"contract"}, error_model="numpy")
 def normals_kernel(p, out):  # pragma: no cover - compiled
     """Central-difference normals of an organised cloud, see ``geometry.organized_normals``.
 
-    ``p`` (H, W, 3) float64, ``out`` (H, W, 3) float64 (every entry written): the
-    interior gets ``(X[v,u+1]-X[v,u-1]) x (X[v+1,u]-X[v-1,u])`` normalised and
-    turned towards the origin, NaN where it is degenerate or not finite.
+    ``p`` (H, 3W) float64 (an (H, W, 3) cloud reshaped), ``out`` (H, 3W) float64
+    (every entry written): the interior gets
+    ``(X[v,u+1]-X[v,u-1]) x (X[v+1,u]-X[v-1,u])`` normalised (relative error under
+    1e-13, see :func:`_rsqrt_f32`) and turned towards the origin, NaN where it is
+    degenerate or not finite.
 
-    LLVM does not vectorise the stride-3 (x, y, z) loads, and the square root
-    and divisions are the costly part: each block of rows de-interleaves every
-    input row once into a ring of three contiguous rows, the arithmetic runs
+    Each block of rows de-interleaves every input row once into a ring of three
+    contiguous rows (vectorised, :func:`_deinterleave`), the arithmetic runs
     branch-free (selects) on those, vectorised, and the result is interleaved
     back. The former one-loop version was 2.3-2.5x its copy floor.
     """
-    H, W, _ = p.shape
+    H = p.shape[0]
+    W = p.shape[1] // 3
     nan = np.nan
     nblocks = min(H, 64)  # a few per core: rows differ little in cost
     for bi in prange(nblocks):
@@ -425,15 +478,13 @@ def normals_kernel(p, out):  # pragma: no cover - compiled
         _deinterleave(p, v0, ring[v0 % 3])
         for v in range(v0, v1):
             if v == 0 or v == H - 1:
-                for u in range(W):
-                    out[v, u, 0] = nan
-                    out[v, u, 1] = nan
-                    out[v, u, 2] = nan
+                out[v, :] = nan
                 if v + 1 < H:
                     _deinterleave(p, v + 1, ring[(v + 1) % 3])
                 continue
             _deinterleave(p, v + 1, ring[(v + 1) % 3])
             up, row, down = ring[(v - 1) % 3], ring[v % 3], ring[(v + 1) % 3]
+            slow = 0
             for u in range(1, W - 1):
                 ax = row[0, u + 1] - row[0, u - 1]
                 ay = row[1, u + 1] - row[1, u - 1]
@@ -444,27 +495,31 @@ def normals_kernel(p, out):  # pragma: no cover - compiled
                 cx = ay * bz - az * by
                 cy = az * bx - ax * bz
                 cz = ax * by - ay * bx
-                nn = np.sqrt(cx * cx + cy * cy + cz * cz)
+                nn = cx * cx + cy * cy + cz * cz
                 ok = (nn > 0.0) & (nn < np.inf)  # NaN: a missing neighbour
-                # one division and three products (a vector division costs ~4 products;
-                # within 1 ulp of dividing each component)
-                inv = 1.0 / nn
-                cx *= inv
-                cy *= inv
-                cz *= inv
-                # towards the camera centre: n . (0 - X) >= 0 (a NaN centre is left as is)
-                g = -1.0 if cx * row[0, u] + cy * row[1, u] + cz * row[2, u] > 0.0 else 1.0
-                res[0, u] = cx * g if ok else nan
-                res[1, u] = cy * g if ok else nan
-                res[2, u] = cz * g if ok else nan
+                # 1 / |c| from the float32 reciprocal square root (8 lanes, no division)
+                # and one Newton step in float64: relative error under 1e-13 (the exact
+                # square root and division were a sixth of the kernel); |c|^2 outside
+                # float32's comfortable range is redone exactly below
+                fast = (nn > 1e-30) & (nn < 1e30)
+                r = _rsqrt_f32(nn if fast else 1.0)
+                inv = r * (1.5 - 0.5 * nn * r * r)
+                slow += np.int64(ok & (not fast))
+                # towards the camera centre: n . (0 - X) >= 0 (a NaN centre is left as is);
+                # the sign and the NaN of a missing normal folded into one factor
+                cd = cx * row[0, u] + cy * row[1, u] + cz * row[2, u]
+                g = -inv if cd > 0.0 else inv
+                g = g if ok else nan
+                res[0, u] = cx * g
+                res[1, u] = cy * g
+                res[2, u] = cz * g
+            if slow:
+                _exact_normals(up, row, down, res)
             o = out[v]
             for j in range(3):
-                o[0, j] = nan
-                o[W - 1, j] = nan
-            for u in range(1, W - 1):
-                o[u, 0] = res[0, u]
-                o[u, 1] = res[1, u]
-                o[u, 2] = res[2, u]
+                o[j] = nan
+                o[3 * (W - 1) + j] = nan
+            _interleave(res, o, 1, W - 1)
 
 
 @njit(parallel=True, nogil=True, cache=True)
@@ -577,67 +632,51 @@ def _sq_lengths(a, b, out, shift):  # pragma: no cover - compiled
         out[u] = x * x + y * y + z * z
 
 
-@njit(parallel=True, nogil=True, cache=True)
-def jump_bracket_kernel(p, c, r, nblocks, counts, buf):  # pragma: no cover - compiled
-    """:func:`bracket_gather_kernel` over the squared 4-neighbour distances of a cloud.
-
-    The squared distances of pixel row ``v`` to its right (W-1) and lower (W)
-    neighbours are computed from ``p`` (H, W, 3) float64 (rows de-interleaved so the
-    arithmetic vectorises) and never stored: block ``b`` of rows writes ``counts[b]``
-    as :func:`bracket_gather_kernel` and gathers its values in the bracket into
-    ``buf`` (length ``H * 2W``) from offset ``v0 * 2W``; a row is compacted only
-    when it holds a value of the bracket. The median of the distances
-    is the square root of the median of these (the square root is monotonic).
-    """
-    H, W, _ = p.shape
-    for bi in prange(nblocks):
-        v0 = bi * H // nblocks
-        v1 = (bi + 1) * H // nblocks
-        ring = np.empty((2, 3, W))
-        q = np.empty(2 * W)
-        n_fin = 0
-        n_lo = 0
-        pos = v0 * 2 * W
-        start = pos
-        if v0 < v1:
-            _deinterleave(p, v0, ring[v0 % 2])
-        for v in range(v0, v1):
-            row = ring[v % 2]
-            m = W - 1
-            _sq_lengths(row, row, q[:W - 1], 1)
-            if v + 1 < H:
-                nxt = ring[(v + 1) % 2]
-                _deinterleave(p, v + 1, nxt)
-                _sq_lengths(nxt, row, q[W - 1:2 * W - 1], 0)
-                m = 2 * W - 1
-            f, lw, h = _bracket_count(q[:m], c, r)
-            n_fin += f
-            n_lo += lw
-            if h > 0:
-                pos = _bracket_compact(q[:m], c, r, buf, pos)
-        counts[bi, 0] = n_fin
-        counts[bi, 1] = n_lo
-        counts[bi, 2] = pos - start
+@njit(inline="always", nogil=True, cache=True)
+def _count_compact(q, c, r, buf, pos, tally):  # pragma: no cover - compiled
+    """Count ``q`` into ``tally`` (finite, below, in the bracket) and gather its values
+    in the bracket into ``buf`` at ``pos`` (compacted only when one is there)."""
+    f, lw, h = _bracket_count(q, c, r)
+    tally[0] += f
+    tally[1] += lw
+    if h > 0:
+        pos = _bracket_compact(q, c, r, buf, pos)
+    return pos
 
 
 @njit(parallel=True, nogil=True, cache=True)
-def clean_kernel(p, q_jump, cos_max, keep):  # pragma: no cover - compiled
-    """Jump and grazing test of ``geometry.discontinuity_mask`` in one pass over ``p``.
+def clean_prepare_kernel(p, c, r, cos_max, nblocks, counts, buf,
+                         max_q, pre):  # pragma: no cover - compiled
+    """The one pass over the cloud of ``geometry.discontinuity_mask``.
 
-    ``keep[v, u]`` is True where the point is finite, no squared 4-neighbour
-    distance reaches ``q_jump`` (the smallest square whose root exceeds the jump
-    threshold: ``sqrt(q) > t`` exactly when ``q >= q_jump``; NaN distances are no
-    jump) and the angle between the central-difference normal (as
-    :func:`normals_kernel` forms it; none at the border or beside a missing
-    neighbour: not judged) and the ray to the camera is at most the one whose
-    cosine is ``cos_max``. Rows are de-interleaved into a ring of three, as in
-    :func:`normals_kernel`, the distances and normals are never stored, and the
-    per-pixel loops have no branch (missing neighbours are NaN rows and columns).
+    ``p`` is the (H, W, 3) cloud reshaped to (H, 3W) float64. Per pixel it writes
+    ``max_q[v, u]``, the largest squared distance to a 4-neighbour (NaN distances, a
+    missing neighbour, left out; -inf when there is none), and ``pre[v, u]``: the
+    point is finite and not seen at a grazing angle (the central-difference normal,
+    as :func:`normals_kernel` forms it, makes an angle with the ray to the camera
+    whose cosine is at least ``cos_max``; no normal at the border or beside a
+    missing neighbour: not judged). The jump test then needs only the threshold:
+    ``keep = pre & ~(max_q >= q_jump)`` (:func:`jump_keep_kernel`), exactly what
+    comparing the four distances gives, as ``max`` is monotonic.
+
+    At the same time every squared distance (each pair once: a row's W-1 horizontal
+    then its W vertical ones to the row below) is counted and gathered for the exact
+    median as :func:`bracket_gather_kernel` does with the bracket ``|q - c| <= r``:
+    block ``b`` (of ``nblocks`` blocks of rows) writes ``counts[b]`` and gathers from
+    offset ``v0 * 2W`` of ``buf`` (length ``H * 2W``). A bracket that holds no
+    square (``c = -1, r = 0``) gathers nothing and costs only the counting.
+
+    Rows are de-interleaved into a ring of three (:func:`_deinterleave`); the
+    distances and normals are never stored, and the per-pixel loops have no branch.
+    This replaces a pass that only gathered and a second that recomputed every
+    distance and normal once the threshold was known (49 B per pixel moved, now 24
+    + 9 + 9 + 1).
     """
-    H, W, _ = p.shape
+    H = p.shape[0]
+    W = p.shape[1] // 3
     nan = np.nan
+    ninf = -np.inf
     cos2 = cos_max * cos_max
-    nblocks = min(H, 64)
     for bi in prange(nblocks):
         v0 = bi * H // nblocks
         v1 = (bi + 1) * H // nblocks
@@ -647,55 +686,86 @@ def clean_kernel(p, q_jump, cos_max, keep):  # pragma: no cover - compiled
         qh[W] = nan
         qv = np.empty((2, W))  # squared distance to the row below, of rows v - 1 and v
         none = np.full(W, nan)  # the distance to a row outside the image
-        graze = np.empty(W)  # (c . X)^2 - cos_max^2 |c|^2 |X|^2: < 0 is grazing; NaN: no normal
-        _deinterleave(p, v0, ring[v0 % 3])
-        if v0 > 0:
-            _deinterleave(p, v0 - 1, ring[(v0 - 1) % 3])
-            _sq_lengths(ring[v0 % 3], ring[(v0 - 1) % 3], qv[(v0 - 1) % 2], 0)
+        tally = np.zeros(2, dtype=np.int64)
+        pos = v0 * 2 * W
+        start = pos
+        if v0 < v1:
+            _deinterleave(p, v0, ring[v0 % 3])
+            if v0 > 0:  # the distance to the row above is counted by the block above
+                _deinterleave(p, v0 - 1, ring[(v0 - 1) % 3])
+                _sq_lengths(ring[v0 % 3], ring[(v0 - 1) % 3], qv[(v0 - 1) % 2], 0)
         for v in range(v0, v1):
             row = ring[v % 3]
             up = ring[(v - 1) % 3]
             down = ring[(v + 1) % 3]
             qup = qv[(v - 1) % 2] if v > 0 else none
             qdown = none
+            _sq_lengths(row, row, qh[1:W], 1)
+            pos = _count_compact(qh[1:W], c, r, buf, pos, tally)
             if v + 1 < H:
                 qdown = qv[v % 2]
                 _deinterleave(p, v + 1, down)
                 _sq_lengths(down, row, qdown, 0)
-            _sq_lengths(row, row, qh[1:W], 1)
+                pos = _count_compact(qdown, c, r, buf, pos, tally)
+            mq = max_q[v]
+            pv = pre[v]
             for u in range(W):
-                graze[u] = nan
-            if 0 < v < H - 1:
-                for u in range(1, W - 1):
-                    ax = row[0, u + 1] - row[0, u - 1]
-                    ay = row[1, u + 1] - row[1, u - 1]
-                    az = row[2, u + 1] - row[2, u - 1]
-                    bx = down[0, u] - up[0, u]
-                    by = down[1, u] - up[1, u]
-                    bz = down[2, u] - up[2, u]
-                    cx = ay * bz - az * by
-                    cy = az * bx - ax * bz
-                    cz = ax * by - ay * bx
-                    nn2 = cx * cx + cy * cy + cz * cz
-                    x = row[0, u]
-                    y = row[1, u]
-                    z = row[2, u]
-                    # The normal turned to the camera makes cos = |c . X| / (|c| |X|) with
-                    # the ray back to it; grazing when cos < cos_max, i.e. (c . X)^2 <
-                    # cos_max^2 |c|^2 |X|^2: no square root or division (the reference
-                    # takes two of each; the decisions differ only within a few ulp of
-                    # the limit angle). |c|^2 in (0, inf): a normal exists.
-                    cd = cx * x + cy * y + cz * z
-                    g2 = cd * cd - cos2 * (nn2 * (x * x + y * y + z * z))
-                    ok = (nn2 > 0.0) & (nn2 < np.inf)
-                    graze[u] = g2 if ok else nan
-            kv = keep[v]
-            for u in range(W):
-                fin = ((abs(row[0, u]) <= FLOAT64_MAX) & (abs(row[1, u]) <= FLOAT64_MAX)
-                       & (abs(row[2, u]) <= FLOAT64_MAX))
-                jump = ((qh[u] >= q_jump) | (qh[u + 1] >= q_jump) | (qup[u] >= q_jump)
-                        | (qdown[u] >= q_jump))
-                kv[u] = fin & (not jump) & (not graze[u] < 0.0)
+                m = ninf
+                a = qh[u]
+                m = a if a > m else m  # NaN: not greater, left out
+                a = qh[u + 1]
+                m = a if a > m else m
+                a = qup[u]
+                m = a if a > m else m
+                a = qdown[u]
+                m = a if a > m else m
+                mq[u] = m
+                pv[u] = ((abs(row[0, u]) <= FLOAT64_MAX) & (abs(row[1, u]) <= FLOAT64_MAX)
+                         & (abs(row[2, u]) <= FLOAT64_MAX))
+            if not 0 < v < H - 1:
+                continue
+            for u in range(1, W - 1):
+                ax = row[0, u + 1] - row[0, u - 1]
+                ay = row[1, u + 1] - row[1, u - 1]
+                az = row[2, u + 1] - row[2, u - 1]
+                bx = down[0, u] - up[0, u]
+                by = down[1, u] - up[1, u]
+                bz = down[2, u] - up[2, u]
+                cx = ay * bz - az * by
+                cy = az * bx - ax * bz
+                cz = ax * by - ay * bx
+                nn2 = cx * cx + cy * cy + cz * cz
+                x = row[0, u]
+                y = row[1, u]
+                z = row[2, u]
+                # The normal turned to the camera makes cos = |c . X| / (|c| |X|) with the
+                # ray back to it; grazing when cos < cos_max, i.e. (c . X)^2 < cos_max^2
+                # |c|^2 |X|^2: no square root or division (the reference takes two of
+                # each; the decisions differ only within a few ulp of the limit angle).
+                # |c|^2 in (0, inf): a normal exists (none at the border: not judged).
+                cd = cx * x + cy * y + cz * z
+                g2 = cd * cd - cos2 * (nn2 * (x * x + y * y + z * z))
+                graze = (nn2 > 0.0) & (nn2 < np.inf) & (g2 < 0.0)
+                pv[u] = pv[u] & (not graze)
+        counts[bi, 0] = tally[0]
+        counts[bi, 1] = tally[1]
+        counts[bi, 2] = pos - start
+
+
+@njit(parallel=True, nogil=True, cache=True)
+def jump_keep_kernel(max_q, pre, q_jump, keep):  # pragma: no cover - compiled
+    """``keep = pre & ~(max_q >= q_jump)`` (2-D arrays), the second step of the cleaning.
+
+    ``q_jump`` is the smallest square whose root exceeds the jump threshold
+    (``sqrt(q) > t`` exactly when ``q >= q_jump``), see ``geometry._square_threshold``.
+    """
+    H, W = keep.shape
+    for v in prange(H):
+        mq = max_q[v]
+        pv = pre[v]
+        kv = keep[v]
+        for u in range(W):
+            kv[u] = pv[u] & (not mq[u] >= q_jump)
 
 
 # --------------------------------------------------------------------------- triangulation
@@ -708,7 +778,8 @@ def ray_plane_kernel(rays, coord, o_w, o_p, R, plane, k, parallel_cos,
     (NaN: skipped), ``o_w`` the camera centre, ``o_p = R o_w + t``, ``R`` (3, 3)
     world -> projector; ``plane = (fx, skew, cx, fy, cy)``; ``k`` 0 for a
     column (normal ``(fx, skew, cx - u)``), 1 for a row (``(0, fy, cy - v)``).
-    ``out`` (M, 3) gets ``o_w + s d`` and ``valid`` (M,) True where ``s > 0``,
+    ``out`` (3M,) (an (M, 3) array flattened) gets ``o_w + s d`` and ``valid`` (M,)
+    True where ``s > 0``,
     the ray is not parallel to the plane and the point lies in front of the
     projector; elsewhere NaN and False.
     """
@@ -719,10 +790,21 @@ def ray_plane_kernel(rays, coord, o_w, o_p, R, plane, k, parallel_cos,
     ny0 = plane[1] if k == 0 else plane[3]
     nz0 = plane[2] if k == 0 else plane[4]
     pc2 = parallel_cos * parallel_cos
+    # The plane of coordinate c has the normal n = (nx0, ny0, nz0 - c) in the projector
+    # frame, so with the ray R d: n . R d = (R^T n) . d = A . d - c B . d, where
+    # A = R^T (nx0, ny0, nz0) and B = R^T e_z (the projector's depth of d), and
+    # n . o_p = n0 - c o_p[2]: two dot products per pixel instead of rotating the ray.
+    a0 = R[0, 0] * nx0 + R[1, 0] * ny0 + R[2, 0] * nz0
+    a1 = R[0, 1] * nx0 + R[1, 1] * ny0 + R[2, 1] * nz0
+    a2 = R[0, 2] * nx0 + R[1, 2] * ny0 + R[2, 2] * nz0
+    b0, b1, b2 = R[2, 0], R[2, 1], R[2, 2]
+    n0 = nx0 * o_p[0] + ny0 * o_p[1] + nz0 * o_p[2]
+    nxy2 = nx0 * nx0 + ny0 * ny0
     # Chunks of 256 pixels: the planar rays read by vector loads, the arithmetic
     # branch-free (selects, NaN where invalid) so it vectorises, the points interleaved
-    # into the output after. The former per-pixel loop with early exits ran scalar (square
-    # root and division per pixel) at 2.7x its memory floor.
+    # into the flat output after (constant stride 3: vector shuffles). The former
+    # per-pixel loop with early exits ran scalar (square root and division per pixel)
+    # at 2.7x its memory floor.
     for b in prange(nblocks):
         i0 = b * m // nblocks
         i1 = (b + 1) * m // nblocks
@@ -734,15 +816,13 @@ def ray_plane_kernel(rays, coord, o_w, o_p, R, plane, k, parallel_cos,
                 dx = rays[0, j0 + j]
                 dy = rays[1, j0 + j]
                 dz = rays[2, j0 + j]
-                px = R[0, 0] * dx + R[0, 1] * dy + R[0, 2] * dz
-                py = R[1, 0] * dx + R[1, 1] * dy + R[1, 2] * dz
-                pz = R[2, 0] * dx + R[2, 1] * dy + R[2, 2] * dz
-                nz = nz0 - c
-                denom = nx0 * px + ny0 * py + nz * pz
-                num = nx0 * o_p[0] + ny0 * o_p[1] + nz * o_p[2]
+                pz = b0 * dx + b1 * dy + b2 * dz
+                denom = a0 * dx + a1 * dy + a2 * dz - c * pz
+                num = n0 - c * o_p[2]
                 # |denom| > cos |n| squared on both sides: no square root per pixel (the
                 # division that remains and the square root were the compute floor)
-                n_sq = nx0 * nx0 + ny0 * ny0 + nz * nz
+                nz = nz0 - c
+                n_sq = nxy2 + nz * nz
                 s = -num / denom
                 # c finite; the ray not parallel to the plane; in front of the camera and
                 # of the projector (the plane's half behind the projector is never lit)
@@ -752,7 +832,4 @@ def ray_plane_kernel(rays, coord, o_w, o_p, R, plane, k, parallel_cos,
                 res[1, j] = o_w[1] + s * dy if ok else nan
                 res[2, j] = o_w[2] + s * dz if ok else nan
                 valid[j0 + j] = ok
-            for j in range(n):
-                out[j0 + j, 0] = res[0, j]
-                out[j0 + j, 1] = res[1, j]
-                out[j0 + j, 2] = res[2, j]
+            _interleave(res, out[3 * j0:3 * (j0 + n)], 0, n)

@@ -315,7 +315,7 @@ def triangulate(camera: PinholeModel, projector: PinholeModel, projector_coord: 
         ray_plane_kernel(_pixel_rays(camera), np.ascontiguousarray(coord), o_w,
                          np.asarray(R @ o_w + t, dtype=np.float64),
                          np.ascontiguousarray(R, dtype=np.float64), plane, k, _PARALLEL_COS,
-                         pts, valid)
+                         pts.reshape(-1), valid)
         return TriangulationResult(points=pts.reshape(shape + (3,)), valid=valid.reshape(shape))
     pts = pts.reshape(shape + (3,))
     return TriangulationResult(points=pts, valid=np.all(np.isfinite(pts), axis=-1))
@@ -510,7 +510,7 @@ def organized_normals(points: np.ndarray) -> np.ndarray:
         return np.full(p.shape, np.nan)
     n = np.empty(p.shape)
     # One compiled pass (the numpy version took 15 whole-array passes: 0.2-0.4 s at 1.3 MP).
-    normals_kernel(p, n)
+    normals_kernel(p.reshape(p.shape[0], -1), n.reshape(p.shape[0], -1))
     return n
 
 
@@ -549,15 +549,16 @@ def discontinuity_mask(points: np.ndarray, *, max_jump_mm: float | None = None,
     phase errors (thesis 5.x, shadowing in 2.1); this is the usual cleaning
     before meshing.
 
-    Two compiled passes over the cloud, nothing of image size stored between
-    them: the default threshold's median is selected exactly (the square root of
-    the median squared distance; :func:`finite_median`'s bracket, taken from the
-    distances of every 64th row, then the values inside it partitioned), and the
-    second pass makes the jump test on squared distances against the smallest
-    square whose root exceeds the threshold (so it decides exactly as the
-    distances would) and the grazing test as ``(n . X)^2 < cos^2 |n|^2 |X|^2``
-    on the unnormalised central-difference normal (no root or division; it
-    differs from comparing the angle only within a few ulp of the limit).
+    One compiled pass over the cloud (``_kernels.clean_prepare_kernel``) makes the
+    grazing test as ``(n . X)^2 < cos^2 |n|^2 |X|^2`` on the unnormalised
+    central-difference normal (no root or division; it differs from comparing the
+    angle only within a few ulp of the limit), stores each point's largest squared
+    neighbour distance and gathers what the default threshold's exact median needs
+    (the square root of the median squared distance; :func:`finite_median`'s
+    bracket, taken from the distances of every 64th row, then the values inside it
+    partitioned). A second, light pass compares the stored squares with the
+    smallest square whose root exceeds the threshold, so it decides exactly as the
+    distances would.
 
     Examples
     --------
@@ -567,7 +568,7 @@ def discontinuity_mask(points: np.ndarray, *, max_jump_mm: float | None = None,
     >>> discontinuity_mask(pts)[0].tolist()
     [True, True, False, False, True, True]
     """
-    from fringescan.processing._kernels import clean_kernel, jump_bracket_kernel
+    from fringescan.processing._kernels import clean_prepare_kernel, jump_keep_kernel
 
     p = np.ascontiguousarray(_check_organised(points))
     if not (0 < max_angle_deg <= 90):
@@ -575,18 +576,23 @@ def discontinuity_mask(points: np.ndarray, *, max_jump_mm: float | None = None,
     if max_jump_mm is not None and (not np.isfinite(max_jump_mm) or max_jump_mm <= 0):
         raise ValueError(f"max_jump_mm must be finite and positive, got {max_jump_mm!r}")
     height, width = p.shape[:2]
+    flat = p.reshape(height, 3 * width)  # the kernels' layout (constant stride 3)
+    cos_max = float(np.cos(np.deg2rad(max_angle_deg)))
+    nblocks = min(height, 64)
+    max_q = np.empty((height, width))
+    pre = np.empty((height, width), dtype=bool)
+
+    def gather(c: float, r: float) -> tuple[int, int, np.ndarray]:
+        counts = np.empty((nblocks, 3), dtype=np.int64)
+        buf = np.empty(height * 2 * width if r > 0 else 1)
+        clean_prepare_kernel(flat, c, r, cos_max, nblocks, counts, buf, max_q, pre)
+        return _gathered(counts, buf, [b * height // nblocks * 2 * width
+                                       for b in range(nblocks)])
+
     if max_jump_mm is None:
         # The median of the finite neighbour distances, exactly: the square root of the
-        # median of their squares (monotonic), selected without storing them.
-        nblocks = min(height, 64)
-
-        def gather(c: float, r: float) -> tuple[int, int, np.ndarray]:
-            counts = np.empty((nblocks, 3), dtype=np.int64)
-            buf = np.empty(height * 2 * width)
-            jump_bracket_kernel(p, c, r, nblocks, counts, buf)
-            return _gathered(counts, buf, [b * height // nblocks * 2 * width
-                                           for b in range(nblocks)])
-
+        # median of their squares (monotonic), selected in the same pass that prepares
+        # the jump and grazing tests, without storing the distances.
         # The bracket's sample: the distances of every step-th row (a 64th of them).
         step = max(1, height // 64)
         dr = np.diff(p[::step], axis=1)
@@ -599,9 +605,10 @@ def discontinuity_mask(points: np.ndarray, *, max_jump_mm: float | None = None,
         a, b = order
         med = math.sqrt(a) if a == b else 0.5 * (math.sqrt(a) + math.sqrt(b))
         max_jump_mm = 5.0 * med
+    else:
+        gather(-1.0, 0.0)  # no median needed: a bracket that holds no square
     keep = np.empty((height, width), dtype=bool)
-    clean_kernel(p, _square_threshold(float(max_jump_mm)),
-                 float(np.cos(np.deg2rad(max_angle_deg))), keep)
+    jump_keep_kernel(max_q, pre, _square_threshold(float(max_jump_mm)), keep)
     return keep
 
 
