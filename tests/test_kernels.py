@@ -262,8 +262,22 @@ def test_normals_kernel_equals_the_numpy_normals(h, w):
     ref = _reference_normals(p)
     assert np.array_equal(np.isnan(n), np.isnan(ref))
     ok = np.isfinite(ref)
-    # same cross product; the kernel multiplies by 1 / norm (one rounding more than the
-    # reference's division, 1 ulp of a unit component): float64 rounding, 1e-14 is ample
+    # same cross product; the kernel multiplies by 1 / |c| from the float32 reciprocal
+    # square root (LLVM's estimate with one float32 Newton step: relative error e <= 2^-22)
+    # refined by one float64 Newton step, which leaves 1.5 e^2 = 8.5e-14 plus a few ulp:
+    # each unit component within 2e-13
+    np.testing.assert_allclose(n[ok], ref[ok], atol=2e-13)
+
+
+@pytest.mark.parametrize("scale", [1e-18, 1e18])
+def test_normals_kernel_outside_the_float32_range(scale):
+    # |c|^2 scales as scale^4: 1e-72 and 1e72 lie outside float32, where the kernel redoes
+    # the pixels with the exact square root and division (1 ulp, as the reference)
+    p = _rough_cloud(h=40, w=30) * scale
+    n = organized_normals(p)
+    ref = _reference_normals(p)
+    assert np.array_equal(np.isnan(n), np.isnan(ref))
+    ok = np.isfinite(ref)
     np.testing.assert_allclose(n[ok], ref[ok], atol=1e-14)
 
 
