@@ -5,7 +5,7 @@ The edits themselves are data (:mod:`fringescan.processing.cloud_edit`), kept
 in order, written to the session's ``model/edits.json`` after each change and
 applied by ``fringescan mesh`` too, so what the window shows cut away is what
 the mesh leaves out. The shown clouds are the window's thinned copies (at most
-:data:`~fringescan.app.viewport.DISPLAY_BUDGET` points); the counts it reports
+:func:`~fringescan.app.viewport.display_budget` points); the counts it reports
 are of those, the CLI applies the same edits to every point.
 
 Measuring: markers on picked points (right click with "Marker" on) labelled

@@ -710,10 +710,10 @@ class MainWindow(QMainWindow):
                     if Path(p).name == "points.ply"), None)
         if ply is None or not ply.is_file():
             return
-        from fringescan.app.viewport import DISPLAY_BUDGET
+        from fringescan.app.viewport import display_budget
 
         n = int(result.get("n_points") or 0) * max(len(session.views), 1)
-        every = max(1, int(np.ceil(n / DISPLAY_BUDGET)))
+        every = max(1, int(np.ceil(n / display_budget())))
         entry = next((v for v in session.views if int(v["index"]) == int(view)), {})
         from fringescan.processing.session import SessionError
 
@@ -1020,7 +1020,7 @@ def graph_result_cloud(results: dict) -> dict | None:
     """
     import numpy as np
 
-    from fringescan.app.viewport import DISPLAY_BUDGET
+    from fringescan.app.viewport import display_budget
 
     clouds = [outs["points"] for outs in results.values()
               if isinstance(outs, dict) and isinstance(outs.get("points"), dict)
@@ -1036,7 +1036,7 @@ def graph_result_cloud(results: dict) -> dict | None:
         ok &= np.all(np.isfinite(np.asarray(cloud["normals"]).reshape(-1, 3)), axis=1)
     # drawn thinned like the session's clouds: a quarter of the display budget
     n_valid = int(ok.sum())
-    every = max(1, int(np.ceil(n_valid / (DISPLAY_BUDGET // 4))))
+    every = max(1, int(np.ceil(n_valid / (display_budget() // 4))))
     scal = {k: np.asarray(cloud[k]).reshape(-1)[ok][::every]
             for k in ("intensity", "modulation") if cloud.get(k) is not None}
     frames = next((o["frames"] for o in results.values()

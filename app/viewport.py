@@ -36,12 +36,49 @@ from PySide6.QtWidgets import (
     QWidget,
 )
 
-__all__ = ["DISPLAY_BUDGET", "STANDARD_VIEWS", "VIEW_KEYS", "Viewport", "cloud_in_object_frame",
-           "nearest_point_text", "scale_bar_title", "vertex_normals"]
+__all__ = ["DISPLAY_BUDGET", "GPU_DISPLAY_BUDGET", "STANDARD_VIEWS", "VIEW_KEYS", "Viewport",
+           "cloud_in_object_frame", "display_budget", "nearest_point_text",
+           "renderer_is_software", "scale_bar_title", "vertex_normals"]
 
-# Points drawn at most for a session's view clouds: llvmpipe (software OpenGL, no
-# multisampling) draws 200k points in about 60 ms a frame (measured on the 2-core machine).
-DISPLAY_BUDGET = 200_000
+# Points drawn at most for a session's view clouds with software OpenGL (llvmpipe, no
+# multisampling): a frame costs about 0.25 us a point on the 2-core machine, 24-28 ms for
+# 100k and 48-56 ms for 200k (``benchmarks/bench_viewport.py``); at 200k, one frame beside
+# the work of a processing made stalls of 110-150 ms. With a GPU the frame is a few ms.
+DISPLAY_BUDGET = 100_000
+GPU_DISPLAY_BUDGET = 1_000_000
+#: OpenGL renderers that rasterise on the CPU (``glGetString(GL_RENDERER)``)
+SOFTWARE_RENDERERS = ("llvmpipe", "softpipe", "swrast", "swiftshader", "software rasterizer",
+                      "basic render driver", "gdi generic")
+_BUDGET: dict[str, int] = {}
+
+
+def display_budget() -> int:
+    """Points drawn at most for a session's clouds in this process.
+
+    ``FRINGESCAN_DISPLAY_POINTS`` when set (a whole number, at least 1000); else
+    :data:`GPU_DISPLAY_BUDGET` once the first 3D view found a hardware OpenGL
+    renderer, :data:`DISPLAY_BUDGET` until then and with software OpenGL.
+    """
+    env = os.environ.get("FRINGESCAN_DISPLAY_POINTS", "").strip()
+    if env:
+        try:
+            n = int(float(env))
+        except ValueError:
+            n = 0
+        if n >= 1000:
+            return n
+        import logging
+
+        logging.getLogger(__name__).warning(
+            "FRINGESCAN_DISPLAY_POINTS=%r is not a whole number >= 1000; using %d", env,
+            _BUDGET.get("points", DISPLAY_BUDGET))
+    return _BUDGET.get("points", DISPLAY_BUDGET)
+
+
+def renderer_is_software(capabilities: str) -> bool:
+    """True when VTK's ``ReportCapabilities()`` names a CPU renderer (or none)."""
+    line = next((ln for ln in capabilities.splitlines() if "renderer string" in ln.lower()), "")
+    return not line or any(name in line.lower() for name in SOFTWARE_RENDERERS)
 
 # Camera placements relative to the scene centre c and size d (model frame = view 0's camera
 # frame: x right, y down, z away from the camera; the turntable axis is near -y). Keys 1-7 in
@@ -310,6 +347,13 @@ class Viewport(QWidget):
         self._mesh_style["_warm_overlay"]["color"] = FILLED_COLOUR
         self._draw("_warm_overlay", render=False)
         self.plotter.render()
+        if "points" not in _BUDGET:  # the renderer is known once a frame was drawn
+            try:
+                caps = str(self.plotter.ren_win.ReportCapabilities())
+            except Exception:  # noqa: BLE001 - an odd VTK build: keep the software budget
+                caps = ""
+            _BUDGET["points"] = (DISPLAY_BUDGET if renderer_is_software(caps)
+                                 else GPU_DISPLAY_BUDGET)
         for name in ("_warm_cloud", "_warm_mesh", "_warm_overlay"):
             self.remove(name, render=False)
         for title in list(self.plotter.scalar_bars.keys()):
@@ -419,16 +463,16 @@ class Viewport(QWidget):
                 and all(np.array_equal(np.asarray(old.point_data[k]), arrays[k])
                         for k in arrays))
 
-    def show_session(self, session_path: str | os.PathLike, budget: int = DISPLAY_BUDGET,
+    def show_session(self, session_path: str | os.PathLike, budget: int | None = None,
                      block: bool = False) -> list[str]:
         """Show the ``results/points.ply`` of every processed view of a session.
 
         Clouds are placed by the registration's poses once the session is
         stitched (where the mesh and the edits put them), else by the
         turntable (module docstring) when the calibration has its axis. At
-        most ``budget`` points are drawn in all
-        (every n-th point of each view, the same n for all): a software-rendered
-        frame of 200k points takes about 60 ms, of a million 0.3 s. The files
+        most ``budget`` points are drawn in all (default :func:`display_budget`;
+        every n-th point of each view, the same n for all): a software-rendered
+        frame of 100k points takes about 25 ms, of a million 0.25 s. The files
         are read and thinned on a worker thread and handed to VTK one view per
         event-loop turn, so the window stays responsive; :attr:`clouds_shown`
         fires with the names once all are drawn (``block=True``: read here and
@@ -452,7 +496,8 @@ class Viewport(QWidget):
                                      *axis,
                                      pose=poses.get(int(v["index"]))))
         total = sum(_ply_vertex_count(j.path) for j in jobs)
-        every = max(1, int(np.ceil(total / max(int(budget), 1))))
+        budget = display_budget() if budget is None else int(budget)
+        every = max(1, int(np.ceil(total / max(budget, 1))))
         for j in jobs:
             j.every = every
         names = [j.name for j in jobs]

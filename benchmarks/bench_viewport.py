@@ -5,8 +5,9 @@ benchmarks/bench_viewport.py``; software OpenGL without a GPU). Each row is the
 median of 5 renders of one scene in a 1100 x 800 ``Viewport``, with 4x
 multisampling (pyvista's default) and without it (fringescan's default,
 ``FRINGESCAN_MULTISAMPLES``). Scenes: the empty view with its axes, a 17k-point
-cloud (one view at the display budget of 12 views), 200k points (the whole
-budget, ``DISPLAY_BUDGET``) and a 40k-triangle textured sphere (the size of
+cloud (one view at the former display budget of 12 views), 100k points (the
+whole software budget, ``DISPLAY_BUDGET``), 200k points (the former budget) and a
+40k-triangle textured sphere (the size of
 the viewing copy of a stitched model, with a 1024 px texture).
 """
 
@@ -19,7 +20,7 @@ import time
 
 import numpy as np
 
-SCENES = ("empty + axes", "17k points", "200k points", "40k triangles textured")
+SCENES = ("empty + axes", "17k points", "100k points", "200k points", "40k triangles textured")
 
 
 def _child(multisamples: int) -> None:
@@ -51,7 +52,7 @@ def _child(multisamples: int) -> None:
 
     rng = np.random.default_rng(0)
     out = [median_render()]
-    for n in (17_000, 200_000):
+    for n in (17_000, 100_000, 200_000):
         pts = rng.normal(size=(n, 3)) * 50 + [0, 0, 1100]
         vp.show_cloud("c", pts, render=False)
         p.reset_camera()
@@ -76,8 +77,8 @@ def main() -> None:
         res = subprocess.run([sys.executable, __file__, "--child", str(ms)],
                              capture_output=True, text=True, check=True)
         vals = res.stdout.strip().splitlines()[-1].split()
-        rows[ms] = [float(v) for v in vals[:4]]
-        n_tri = int(vals[4])
+        rows[ms] = [float(v) for v in vals[:len(SCENES)]]
+        n_tri = int(vals[len(SCENES)])
     print(f"median frame time, ms (1100 x 800, {os.cpu_count()} cores; sphere {n_tri} "
           "triangles)")
     print(f"{'scene':26s} {'4x MSAA':>9s} {'no MSAA':>9s} {'ratio':>6s}")

@@ -111,10 +111,10 @@ def test_clouds_appear_per_view_cancel_keeps_them_and_process_resumes(window, qt
     # no show_session ran (Process did not finish): these clouds were drawn view by view
     names = [f"view_{v:03d}" for v in done]
     qtbot.waitUntil(lambda: w.viewport.actor_names() == names, timeout=20000)
-    from fringescan.app.viewport import DISPLAY_BUDGET
+    from fringescan.app.viewport import display_budget
 
     # thinned for the whole session's budget: N_VIEWS views of about this size fit it
-    assert N_VIEWS * w.viewport.dataset(names[0]).n_points <= DISPLAY_BUDGET
+    assert N_VIEWS * w.viewport.dataset(names[0]).n_points <= display_budget()
 
     # Process resumes: only the views left are processed, the finished files untouched
     stamps = {v: _points(session, v).stat().st_mtime_ns for v in done}

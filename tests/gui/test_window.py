@@ -133,9 +133,11 @@ def test_turntable_session_to_textured_mesh_export_and_reopen(window, qtbot, tmp
     assert w.viewport.actor_names() == names
     assert set(names) <= set(w.viewport.plotter.renderer.actors)
     # at most the display budget is drawn, every view thinned alike
-    from fringescan.app.viewport import DISPLAY_BUDGET
+    from fringescan.app.viewport import DISPLAY_BUDGET, display_budget
 
     shown = sum(w.viewport.dataset(n).n_points for n in names)
+    # software OpenGL under Xvfb: the software budget (FRINGESCAN_DISPLAY_POINTS unset)
+    assert display_budget() == DISPLAY_BUDGET
     assert 0.5 * DISPLAY_BUDGET < shown <= DISPLAY_BUDGET
     cloud = w.viewport.dataset("view_000")
     assert cloud.n_points > 5000 and "intensity" in cloud.array_names
@@ -198,7 +200,7 @@ def test_turntable_session_to_textured_mesh_export_and_reopen(window, qtbot, tmp
 
     ply = read_ply(session / "view_000" / "results" / "points.ply")
     shown_pts = np.asarray(w.viewport.dataset("graph_result").points)
-    every = int(np.ceil(len(ply["x"]) / (DISPLAY_BUDGET // 4)))  # drawn thinned
+    every = int(np.ceil(len(ply["x"]) / (display_budget() // 4)))  # drawn thinned
     ply_pts = np.stack([ply["x"], ply["y"], ply["z"]], axis=1)[::every]
     assert len(shown_pts) == len(ply_pts)
     # placed by the turntable like the view clouds: view 0 is at angle 0, so unchanged
