@@ -425,7 +425,23 @@ def cmd_run(args: argparse.Namespace) -> int:
         shown = {k: v for k, v in outs.items() if isinstance(v, (str, int, float))}
         if shown:
             print(f"{node_id}: {shown}")
-    print(f"quality: {quality_text(view_quality(graph, results))}")
+    # A whole-session graph (``thesis-session``) measures its views inside one node, which
+    # reports each view's state and figures: printed per view, as `process` does.
+    rows = [r for outs in results.values() if isinstance(outs.get("report"), dict)
+            for r in (outs["report"].get("views") or []) if isinstance(r, dict) and "view" in r]
+    for r in rows:
+        print(f"view {r['view']} ({float(r.get('angle_deg') or 0.0):g} deg): {r.get('state')}, "
+              f"{r.get('why') or r.get('quality')}")
+    q = view_quality(graph, results)
+    if rows and not any(v is not None for v in q.values()):
+        states = [str(r.get("state")) for r in rows]
+        counts = ", ".join(f"{states.count(s)} {s}" for s in ("done", "cached", "failed")
+                           if states.count(s))
+        points = sum(int(r.get("n_points") or 0) for r in rows)
+        print(f"quality: {len(rows)} views ({counts}), {points} points in all; each view's "
+              "figures above")
+    else:
+        print(f"quality: {quality_text(q)}")
     print(f"ran {len(results)} nodes in {time.time() - t0:.1f} s")
     return 0
 

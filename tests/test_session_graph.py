@@ -71,7 +71,8 @@ def with_session_nodes(monkeypatch):
 
 
 @pytest.mark.slow
-def test_thesis_session_run_gives_the_panels_model(captured, tmp_path, with_session_nodes):
+def test_thesis_session_run_gives_the_panels_model(captured, tmp_path, with_session_nodes,
+                                                  capsys):
     from fringescan.app.cli import main
 
     kc = _campaign()
@@ -84,8 +85,16 @@ def test_thesis_session_run_gives_the_panels_model(captured, tmp_path, with_sess
     assert main(["stitch", str(by_cli), "--quiet"]) == 0
     # two views of a sphere cover under half of it: both paths told it is deliberately partial
     assert main(["mesh", str(by_cli), "--depth", "6", "--max-filled-share", "1"]) == 0
+    capsys.readouterr()
     assert main(["run", "thesis-session", "--quiet", "--set", f"views.path={by_graph}",
                  "--set", "mesh.depth=6", "--set", "model.max_filled_share=1"]) == 0
+    # each view's state and figures, as `process` prints them, and a summary; never "no
+    # quality figures" for a graph whose views node measured every view
+    out = capsys.readouterr().out
+    view_lines = [ln for ln in out.splitlines() if ln.startswith("view ")]
+    assert len(view_lines) == 2 and all(" points, valid " in ln for ln in view_lines), out
+    assert "no quality figures" not in out
+    assert "quality: 2 views (2 done)" in out, out
     # the panel's Stitch + mesh: the graph's own nodes after session.views, on the clouds
     # that processing wrote (session.processed_views in its place)
     g = load_session_graph(registry=with_session_nodes)
