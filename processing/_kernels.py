@@ -120,14 +120,20 @@ def atan2_poly(y, x):  # pragma: no cover - compiled
     :func:`_atan_coefficients`. Largest error against ``np.arctan2`` about
     1e-15 rad (``tests/test_kernels.py``). NaN in, NaN out; ``(0, 0)`` gives 0,
     ``(+0, x < 0)`` gives pi, so callers map -0 to +0 first for the (-pi, pi] range.
+    Finite inputs up to 8.9e307 in magnitude (``|x| + |y|`` must not overflow; the
+    phase kernel's sums of camera counts are below 1e12).
     """
     ax = abs(x)
     ay = abs(y)
     mx = max(ax, ay)
     mn = min(ax, ay)
-    r = mn / mx if mx > 0.0 else 0.0 * mn
-    big = r > _TAN_PI_8
-    z = (r - 1.0) / (r + 1.0) if big else r
+    # r = mn / mx > tan(pi/8) tested without dividing; above it z = (r - 1) / (r + 1) is
+    # (mn - mx) / (mn + mx): one division either way (it was two, a fifth of the kernel's
+    # arithmetic); mx = 0 (both zero) divides 0 by 1
+    big = mn > _TAN_PI_8 * mx
+    num = mn - mx if big else mn
+    den = mn + mx if big else (mx if mx > 0.0 else 1.0)
+    z = num / den
     t = z * z
     p = _C10
     p = p * t + _C9
@@ -149,6 +155,33 @@ def atan2_poly(y, x):  # pragma: no cover - compiled
 
 
 @njit(parallel=True, nogil=True, cache=True, error_model="numpy")
+def _phase_rows_4(stack, weights, out_phase, out_mod, out_bg):  # pragma: no cover - compiled
+    """:func:`phase_kernel` for exactly 4 frames: each pixel's three sums are formed and
+    turned into phase, modulation and background in one loop (the general path stores
+    and reloads three accumulator rows and zeroes them first: 9 of its memory operations
+    a pixel), with the same products summed in the same order, so the same results."""
+    _, H, W = stack.shape
+    s0, s1, s2, s3 = weights[0, 0], weights[0, 1], weights[0, 2], weights[0, 3]
+    c0, c1, c2, c3 = weights[1, 0], weights[1, 1], weights[1, 2], weights[1, 3]
+    a0, a1, a2, a3 = weights[2, 0], weights[2, 1], weights[2, 2], weights[2, 3]
+    for r in prange(H):
+        r0 = stack[0, r]
+        r1 = stack[1, r]
+        r2 = stack[2, r]
+        r3 = stack[3, r]
+        for col in range(W):
+            v0 = np.float64(r0[col])
+            v1 = np.float64(r1[col])
+            v2 = np.float64(r2[col])
+            v3 = np.float64(r3[col])
+            sv = 0.0 + ((s0 * v0 + s1 * v1) + (s2 * v2 + s3 * v3)) + 0.0
+            cv = 0.0 + ((c0 * v0 + c1 * v1) + (c2 * v2 + c3 * v3))
+            out_phase[r, col] = atan2_poly(sv, cv)
+            out_mod[r, col] = np.sqrt(sv * sv + cv * cv)
+            out_bg[r, col] = 0.0 + ((a0 * v0 + a1 * v1) + (a2 * v2 + a3 * v3))
+
+
+@njit(parallel=True, nogil=True, cache=True, error_model="numpy")
 def phase_kernel(stack, weights, out_phase, out_mod, out_bg):  # pragma: no cover - compiled
     """N-step phase in one pass over the stack, see :func:`fringescan.processing.phase`.
 
@@ -161,6 +194,9 @@ def phase_kernel(stack, weights, out_phase, out_mod, out_bg):  # pragma: no cove
     made 16 uint16 frames compute-bound at 3.8x their memory floor.
     """
     n, H, W = stack.shape
+    if n == 4:  # one sweep: the sums stay in registers, no accumulator rows at all
+        _phase_rows_4(stack, weights, out_phase, out_mod, out_bg)
+        return
     for r in prange(H):
         s = np.zeros(W)
         c = np.zeros(W)
@@ -414,6 +450,19 @@ def _interleave(src, o, u0, u1):  # pragma: no cover - compiled
         o[3 * u + 2] = src[2, u]
 
 
+@njit(inline="always", nogil=True, cache=True)
+def _central_cross(up, row, down, u):  # pragma: no cover - compiled
+    """``(X[v,u+1] - X[v,u-1]) x (X[v+1,u] - X[v-1,u])`` from three de-interleaved
+    (3, W) rows: the unnormalised central-difference normal at column ``u``."""
+    ax = row[0, u + 1] - row[0, u - 1]
+    ay = row[1, u + 1] - row[1, u - 1]
+    az = row[2, u + 1] - row[2, u - 1]
+    bx = down[0, u] - up[0, u]
+    by = down[1, u] - up[1, u]
+    bz = down[2, u] - up[2, u]
+    return ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx
+
+
 @njit(nogil=True, cache=True, fastmath={"afn", "arcp"})
 def _rsqrt_f32(q):  # pragma: no cover - compiled
     """``1 / sqrt(q)`` to float32 precision (about 23 bits), as a float64.
@@ -431,15 +480,7 @@ def _exact_normals(up, row, down, res):  # pragma: no cover - compiled
     """Redo ``res[:, u]`` of :func:`normals_kernel` with the exact square root and
     division where ``|c|^2`` is outside (1e-30, 1e30) (float32 would lose it)."""
     for u in range(1, row.shape[1] - 1):
-        ax = row[0, u + 1] - row[0, u - 1]
-        ay = row[1, u + 1] - row[1, u - 1]
-        az = row[2, u + 1] - row[2, u - 1]
-        bx = down[0, u] - up[0, u]
-        by = down[1, u] - up[1, u]
-        bz = down[2, u] - up[2, u]
-        cx = ay * bz - az * by
-        cy = az * bx - ax * bz
-        cz = ax * by - ay * bx
+        cx, cy, cz = _central_cross(up, row, down, u)
         nn = cx * cx + cy * cy + cz * cz
         if (nn > 0.0) and (nn < np.inf) and not ((nn > 1e-30) and (nn < 1e30)):
             inv = 1.0 / np.sqrt(nn)
@@ -486,15 +527,7 @@ def normals_kernel(p, out):  # pragma: no cover - compiled
             up, row, down = ring[(v - 1) % 3], ring[v % 3], ring[(v + 1) % 3]
             slow = 0
             for u in range(1, W - 1):
-                ax = row[0, u + 1] - row[0, u - 1]
-                ay = row[1, u + 1] - row[1, u - 1]
-                az = row[2, u + 1] - row[2, u - 1]
-                bx = down[0, u] - up[0, u]
-                by = down[1, u] - up[1, u]
-                bz = down[2, u] - up[2, u]
-                cx = ay * bz - az * by
-                cy = az * bx - ax * bz
-                cz = ax * by - ay * bx
+                cx, cy, cz = _central_cross(up, row, down, u)
                 nn = cx * cx + cy * cy + cz * cz
                 ok = (nn > 0.0) & (nn < np.inf)  # NaN: a missing neighbour
                 # 1 / |c| from the float32 reciprocal square root (8 lanes, no division)
@@ -725,15 +758,7 @@ def clean_prepare_kernel(p, c, r, cos_max, nblocks, counts, buf,
             if not 0 < v < H - 1:
                 continue
             for u in range(1, W - 1):
-                ax = row[0, u + 1] - row[0, u - 1]
-                ay = row[1, u + 1] - row[1, u - 1]
-                az = row[2, u + 1] - row[2, u - 1]
-                bx = down[0, u] - up[0, u]
-                by = down[1, u] - up[1, u]
-                bz = down[2, u] - up[2, u]
-                cx = ay * bz - az * by
-                cy = az * bx - ax * bz
-                cz = ax * by - ay * bx
+                cx, cy, cz = _central_cross(up, row, down, u)
                 nn2 = cx * cx + cy * cy + cz * cz
                 x = row[0, u]
                 y = row[1, u]
