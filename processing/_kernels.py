@@ -155,33 +155,6 @@ def atan2_poly(y, x):  # pragma: no cover - compiled
 
 
 @njit(parallel=True, nogil=True, cache=True, error_model="numpy")
-def _phase_rows_4(stack, weights, out_phase, out_mod, out_bg):  # pragma: no cover - compiled
-    """:func:`phase_kernel` for exactly 4 frames: each pixel's three sums are formed and
-    turned into phase, modulation and background in one loop (the general path stores
-    and reloads three accumulator rows and zeroes them first: 9 of its memory operations
-    a pixel), with the same products summed in the same order, so the same results."""
-    _, H, W = stack.shape
-    s0, s1, s2, s3 = weights[0, 0], weights[0, 1], weights[0, 2], weights[0, 3]
-    c0, c1, c2, c3 = weights[1, 0], weights[1, 1], weights[1, 2], weights[1, 3]
-    a0, a1, a2, a3 = weights[2, 0], weights[2, 1], weights[2, 2], weights[2, 3]
-    for r in prange(H):
-        r0 = stack[0, r]
-        r1 = stack[1, r]
-        r2 = stack[2, r]
-        r3 = stack[3, r]
-        for col in range(W):
-            v0 = np.float64(r0[col])
-            v1 = np.float64(r1[col])
-            v2 = np.float64(r2[col])
-            v3 = np.float64(r3[col])
-            sv = 0.0 + ((s0 * v0 + s1 * v1) + (s2 * v2 + s3 * v3)) + 0.0
-            cv = 0.0 + ((c0 * v0 + c1 * v1) + (c2 * v2 + c3 * v3))
-            out_phase[r, col] = atan2_poly(sv, cv)
-            out_mod[r, col] = np.sqrt(sv * sv + cv * cv)
-            out_bg[r, col] = 0.0 + ((a0 * v0 + a1 * v1) + (a2 * v2 + a3 * v3))
-
-
-@njit(parallel=True, nogil=True, cache=True, error_model="numpy")
 def phase_kernel(stack, weights, out_phase, out_mod, out_bg):  # pragma: no cover - compiled
     """N-step phase in one pass over the stack, see :func:`fringescan.processing.phase`.
 
@@ -194,9 +167,6 @@ def phase_kernel(stack, weights, out_phase, out_mod, out_bg):  # pragma: no cove
     made 16 uint16 frames compute-bound at 3.8x their memory floor.
     """
     n, H, W = stack.shape
-    if n == 4:  # one sweep: the sums stay in registers, no accumulator rows at all
-        _phase_rows_4(stack, weights, out_phase, out_mod, out_bg)
-        return
     for r in prange(H):
         s = np.zeros(W)
         c = np.zeros(W)
