@@ -41,8 +41,8 @@ __all__ = ["DISPLAY_BUDGET", "GPU_DISPLAY_BUDGET", "STANDARD_VIEWS", "VIEW_KEYS"
            "renderer_is_software", "scale_bar_title", "vertex_normals"]
 
 # Points drawn at most for a session's view clouds with software OpenGL (llvmpipe, no
-# multisampling): a frame costs about 0.25 us a point on the 2-core machine, 24-28 ms for
-# 100k and 48-56 ms for 200k (``benchmarks/bench_viewport.py``); at 200k, one frame beside
+# multisampling): a frame costs about 0.2-0.25 us a point on the 2-core machine, 31 ms for
+# 100k and 46 ms for 200k (``benchmarks/bench_viewport.py``); at 200k, one frame beside
 # the work of a processing made stalls of 110-150 ms. With a GPU the frame is a few ms.
 DISPLAY_BUDGET = 100_000
 GPU_DISPLAY_BUDGET = 1_000_000
