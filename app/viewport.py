@@ -342,7 +342,7 @@ class Viewport(QWidget):
         tri = pv.Plane(center=(0, 0, 1000), i_resolution=1, j_resolution=1)
         self.show_mesh(tri, name="_warm_mesh", texture=np.full((4, 4, 3), 128, np.uint8),
                        render=False)
-        # and the translucent one-colour overlay of a model's filled surface
+        # and the opaque one-colour actor of a model's filled surface
         self.show_mesh(tri.translate((2.0, 0.0, 0.0)), name="_warm_overlay", render=False)
         self._mesh_style["_warm_overlay"]["color"] = FILLED_COLOUR
         self._draw("_warm_overlay", render=False)
@@ -628,8 +628,8 @@ class Viewport(QWidget):
         if self.plotter is None:
             return
         if built["filled"] is not None and name in self._data:
-            # surface no view measured (Poisson's closure, filled holes): drawn over the
-            # texture in one colour, so nobody takes it for measured shape
+            # surface no view measured (Poisson's closure, filled holes): drawn in one
+            # colour in place of its texture, so nobody takes it for measured shape
             self._data[f"{name}_filled"] = built["filled"]
             self._kinds[f"{name}_filled"] = "mesh"
             self._mesh_style[f"{name}_filled"] = {"scalars": None, "texture": None,
@@ -751,8 +751,6 @@ class Viewport(QWidget):
                           clim=st.get("clim"))
             else:
                 kw["color"] = st.get("color", "#d8c8a8")
-                if "color" in st:
-                    kw["opacity"] = 0.85
             self._add_quietly(data, kw)
         if render:
             p.render()
@@ -1100,15 +1098,23 @@ def _textured_model(arrays: Mapping[str, np.ndarray], image: np.ndarray) -> dict
     verts = np.ascontiguousarray(arrays["vertices"], dtype=np.float64)
     tri = np.ascontiguousarray(arrays["triangles"], dtype=np.int64).reshape(-1, 3)
     normals = vertex_normals(verts, tri)
-    mesh = pv.PolyData(verts, np.hstack([np.full((len(tri), 1), 3), tri]).ravel())
+    filled = arrays.get("triangle_filled")
+    filled = (np.asarray(filled, bool).reshape(-1) if filled is not None
+              else np.zeros(len(tri), bool))
+    # the textured actor holds the measured triangles only, and the filled ones are a
+    # separate opaque actor: each triangle is drawn once, with no translucent pass (with
+    # llvmpipe a translucent overlay drawn over the whole textured model made a 40k-triangle
+    # frame 38-46 ms, the split one 25 ms: bench_viewport.py's "mesh+filled" scenes). The
+    # measured part keeps every vertex, so its bounds are the whole model's.
+    shown = tri[~filled]
+    mesh = pv.PolyData(verts, np.hstack([np.full((len(shown), 1), 3), shown]).ravel())
     mesh.active_texture_coordinates = np.asarray(arrays["uvs"], dtype=np.float32)
     mesh.point_data["Normals"] = normals
     mesh.point_data.active_normals_name = "Normals"
     out: dict[str, Any] = {"mesh": mesh, "texture": pv.Texture(image), "triangles": len(tri),
                            "filled": None, "n_filled": 0}
-    filled = arrays.get("triangle_filled")
-    if filled is not None and np.any(filled):
-        sub = tri[np.asarray(filled, bool).reshape(-1)]
+    if np.any(filled):
+        sub = tri[filled]
         used, local = np.unique(sub, return_inverse=True)
         overlay = pv.PolyData(verts[used],
                               np.hstack([np.full((len(sub), 1), 3),

@@ -6,9 +6,13 @@ median of 5 renders of one scene in a 1100 x 800 ``Viewport``, with 4x
 multisampling (pyvista's default) and without it (fringescan's default,
 ``FRINGESCAN_MULTISAMPLES``). Scenes: the empty view with its axes, a 17k-point
 cloud (one view at the former display budget of 12 views), 100k points (the
-whole software budget, ``DISPLAY_BUDGET``), 200k points (the former budget) and a
-40k-triangle textured sphere (the size of
-the viewing copy of a stitched model, with a 1024 px texture).
+whole software budget, ``DISPLAY_BUDGET``), 200k points (the former budget), a
+40k-triangle textured sphere (the size of the viewing copy of a stitched model, with a
+1024 px texture), and that sphere with a tenth of it (its bottom cap) flagged as filled,
+not measured: drawn as the viewport draws a model (``_textured_model``: the measured
+triangles textured, the filled ones an opaque actor of their own) and, for comparison,
+as it was drawn before 2026-12-25 (the whole sphere textured, the cap again on top as a
+translucent overlay, opacity 0.85).
 """
 
 from __future__ import annotations
@@ -20,7 +24,8 @@ import time
 
 import numpy as np
 
-SCENES = ("empty + axes", "17k points", "100k points", "200k points", "40k triangles textured")
+SCENES = ("empty + axes", "17k points", "100k points", "200k points", "40k triangles textured",
+          "  + filled cap, split", "  + filled cap, translucent")
 
 
 def _child(multisamples: int) -> None:
@@ -31,7 +36,7 @@ def _child(multisamples: int) -> None:
     app = QApplication([])
     import pyvista as pv
 
-    from fringescan.app.viewport import Viewport
+    from fringescan.app.viewport import FILLED_COLOUR, Viewport, _textured_model
 
     vp = Viewport()
     vp.resize(1100, 800)
@@ -64,6 +69,27 @@ def _child(multisamples: int) -> None:
     vp.show_mesh(s, name="m", texture=tex, render=False)
     p.reset_camera()
     out.append(median_render())
+    vp.remove("m", render=False)
+    faces = np.asarray(s.triangulate().faces).reshape(-1, 4)[:, 1:]
+    cap = np.asarray(s.points)[faces].mean(axis=1)[:, 2] < 1100 - 48  # 10 % of the sphere
+    arrays = {"vertices": np.asarray(s.points), "triangles": faces,
+              "uvs": np.asarray(s.active_texture_coordinates), "triangle_filled": cap}
+    built = _textured_model(arrays, tex)
+    style = {"scalars": None, "texture": None, "cmap": "viridis", "unit": "mm",
+             "color": FILLED_COLOUR}
+    for whole in (False, True):
+        if whole:  # as before: every triangle textured, the cap again, translucent
+            vp.remove("m", render=False)
+            vp.remove("m_filled", render=False)
+            vp.show_mesh(s, name="m", texture=tex, render=False)
+        else:
+            vp.show_mesh(built["mesh"], name="m", texture=built["texture"], render=False)
+        vp._data["m_filled"], vp._kinds["m_filled"] = built["filled"], "mesh"
+        vp._mesh_style["m_filled"] = dict(style)
+        vp._draw("m_filled", render=False)
+        if whole:
+            p.renderer.actors["m_filled"].GetProperty().SetOpacity(0.85)
+        out.append(median_render())
     print(" ".join(f"{x:.1f}" for x in out), s.n_cells, flush=True)
     vp.close_interactor()
 

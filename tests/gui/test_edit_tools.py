@@ -237,7 +237,14 @@ def test_filled_surface_is_drawn_apart_and_the_lighter_copy_is_said(scene, qtbot
     with qtbot.waitSignal(vp.model_shown, timeout=10000):
         assert vp.show_model(s)
     assert "model_filled" in vp.actor_names()
-    assert vp.dataset("model_filled").n_cells == 1
+    # each triangle drawn once: the measured one textured, the filled one opaque in one colour
+    assert vp.dataset("model_filled").n_cells == 1 and vp.dataset("model").n_cells == 1
+    assert np.asarray(vp.dataset("model").faces).tolist() == [3, 0, 1, 2]
+    actors = vp.plotter.renderer.actors
+    assert actors["model"].texture is not None and actors["model_filled"].texture is None
+    assert actors["model_filled"].GetProperty().GetOpacity() == 1.0
+    # the measured part keeps every vertex: its bounds are the whole model's
+    assert np.allclose(np.asarray(vp.dataset("model").bounds), [0, 10, 0, 10, 1000, 1000])
     text = vp.info.text()
     assert "2 triangles" in text and "Export writes the full mesh, 331,000 triangles" in text
     assert "1 filled (not measured) triangles" in text
