@@ -370,11 +370,9 @@ def _cmd_process(args: argparse.Namespace) -> int:
 def _default_graph_for(session, outputs: str = "points") -> str:
     if outputs == "phase":
         return "phase-only"
-    protocol = session.manifest.get("protocol", {})
-    if str(protocol.get("name", "")).startswith("heterodyne"):
-        return "heterodyne"  # close periods: beats, not a single-fringe level
-    method = protocol.get("method", "phase-shift")
-    return "fft-single" if method == "fft" else "thesis-sculpture"
+    from fringescan.plugins.builtin import default_graph_name
+
+    return default_graph_name(session.manifest)
 
 
 # --------------------------------------------------------------------------- run

@@ -157,15 +157,10 @@ def frame_rate_text(bit_depth: int) -> str:
 
 
 def default_graph_name(manifest: Mapping) -> str:
-    """The built-in graph for a session, as ``fringescan process`` chooses it.
+    """The built-in graph for a session: :func:`fringescan.plugins.builtin.default_graph_name`."""
+    from fringescan.plugins.builtin import default_graph_name as choose
 
-    Examples
-    --------
-    >>> default_graph_name({"protocol": {"method": "fft"}})
-    'fft-single'
-    """
-    method = manifest.get("protocol", {}).get("method", "phase-shift")
-    return "fft-single" if method == "fft" else "thesis-sculpture"
+    return choose(manifest)
 
 
 def view_states(session_path: str | os.PathLike, session: Any = None) -> dict[int, str]:

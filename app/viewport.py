@@ -346,6 +346,12 @@ class Viewport(QWidget):
         self.show_mesh(tri.translate((2.0, 0.0, 0.0)), name="_warm_overlay", render=False)
         self._mesh_style["_warm_overlay"]["color"] = FILLED_COLOUR
         self._draw("_warm_overlay", render=False)
+        # framed, or nothing is rasterised: llvmpipe compiles a fragment shader's code when
+        # it first draws a fragment with it, and the default camera does not see z = 1000 mm
+        # (unframed, this warm-up compiled nothing: with Mesa's shader cache disabled the first
+        # cloud then took 100 ms and the first textured mesh 140-220 ms; framed, 15-37 and 8-36)
+        camera = self.plotter.camera_position
+        self.plotter.reset_camera(render=False)
         self.plotter.render()
         if "points" not in _BUDGET:  # the renderer is known once a frame was drawn
             try:
@@ -356,6 +362,7 @@ class Viewport(QWidget):
                                  else GPU_DISPLAY_BUDGET)
         for name in ("_warm_cloud", "_warm_mesh", "_warm_overlay"):
             self.remove(name, render=False)
+        self.plotter.camera_position = camera
         for title in list(self.plotter.scalar_bars.keys()):
             self.plotter.remove_scalar_bar(title, render=False)
         self.plotter.render()

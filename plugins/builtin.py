@@ -15,6 +15,7 @@ float64), phases radians, lengths millimetres, projector coordinates pixels.
 from __future__ import annotations
 
 import os
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -129,7 +130,9 @@ class SessionViewNode(Node):
         files = _frame_files(manifest, view)
         port = _frames_port(data, view, os.fspath(params["path"]), frame_files=files,
                             projector_size=session_projector_size(session, cal),
-                            camera_noise=session_camera_noise(manifest, data.bit_depth))
+                            camera_noise=session_camera_noise(manifest, data.bit_depth),
+                            complementary_gray=bool(manifest.get("protocol", {}).get(
+                                "complementary_gray", False)))
         return {"frames": port,
                 "calibration": None if cal is None else {
                     "camera": cal.camera, "projector": cal.projector,
@@ -205,9 +208,14 @@ def _frame_files(manifest: dict, view: Any) -> dict:
 
 def _frames_port(data: Any, view: Any, session_path: str | None, *,
                  frame_files: dict | None = None, projector_size: tuple | None = None,
-                 camera_noise: dict | None = None) -> dict:
-    """The ``frames`` port value of a view (a :class:`~fringescan.processing.session.ViewData`)."""
+                 camera_noise: dict | None = None, complementary_gray: bool = False) -> dict:
+    """The ``frames`` port value of a view (a :class:`~fringescan.processing.session.ViewData`).
+
+    ``complementary_gray``: the protocol's last Gray-code frame is the complementary
+    (half-period) bit, as ``graycode-4step`` captures it.
+    """
     return {
+        "complementary_gray": bool(complementary_gray),
         "frame_files": frame_files or {},
         "projector_size": projector_size,
         "camera_noise": camera_noise,
@@ -279,7 +287,8 @@ class VirtualCaptureNode(Node):
                      "read": config.max_code / config.full_well_e * config.read_noise_e,
                      "source": "the virtual rig's sensor"}
             return {"frames": _frames_port(data, 0, None, projector_size=config.projector_size,
-                                           camera_noise=noise),
+                                           camera_noise=noise,
+                                           complementary_gray=protocol.complementary_gray),
                     "calibration": {"camera": rig.camera_model(),
                                     "projector": rig.projector_model()}}
         finally:
@@ -759,7 +768,7 @@ class GrayCodeUnwrapNode(Node):
     """Absolute phase from Gray-code period indices (then coarse -> fine if more periods)."""
 
     type_name = "unwrap.gray_code"
-    version = 2  # 2: extent_px from the session by default
+    version = 3  # 2: extent_px from the session by default; 3: complementary too
     category = "unwrap"
     description = ("Temporal unwrapping with Gray-code stripes (time multiplexing): "
                    "threshold_gray_code + unwrap_gray_code.")
@@ -772,8 +781,9 @@ class GrayCodeUnwrapNode(Node):
         Port("mask", "mask", "valid (and, with several periods, unambiguous) pixels"),
     )
     params = (
-        Param("complementary", "bool", False,
-              description="the last Gray frame is the complementary (half-period) bit"),
+        Param("complementary", "bool", None, optional=True,
+              description="the last Gray frame is the complementary (half-period) bit; "
+                          "default: as the session's protocol says"),
         Param("extent_px", "float", None, range=(1.0, 1.0e6), unit="px", optional=True,
               description="projector extent along the fringe axis; default: the session's "
                           "projector size (manifest or calibration)"),
@@ -800,7 +810,13 @@ class GrayCodeUnwrapNode(Node):
         else:  # the background of a sinusoid is its half level
             bits = threshold_gray_code(gray, threshold=ps["background"])
         extra = None
-        if params["complementary"]:
+        complementary = params["complementary"]
+        if complementary is None:
+            complementary = bool(frames.get("complementary_gray", False))
+        if complementary:
+            if len(bits) < 2:
+                raise ValueError("a complementary Gray code needs at least 2 Gray frames, "
+                                 f"the view has {len(bits)}")
             bits, extra = bits[:-1], bits[-1]
         coarse = unwrap_gray_code(ps["wrapped"][0], bits, period_px=ps["periods_px"][0],
                                   complementary_bits=extra)
@@ -821,7 +837,14 @@ class GrayCodeUnwrapNode(Node):
             phase, ambiguous = r.unwrapped_phase, r.ambiguous
         return _absolute_phase_ports(phase, ambiguous, mask, ps)
 
-    migrate = TemporalUnwrapNode.migrate
+    @classmethod
+    def migrate(cls, params: dict, from_version: int) -> dict:
+        """v1: as the temporal node; v1-v2 stored the old default ``complementary`` False,
+        which was no choice (a complementary session needs True): take the session's."""
+        params = TemporalUnwrapNode.migrate(params, from_version)
+        if from_version < 3 and params.get("complementary") is False:
+            params.pop("complementary")
+        return params
 
 
 class SubtractReferenceNode(Node):
@@ -1258,6 +1281,9 @@ def builtin_graphs() -> dict[str, Graph]:
     ``heterodyne``: the ``fast-4step`` chain with ``unwrap.heterodyne`` (beat
     chains of close periods, as the ``heterodyne-3f`` protocol captures).
 
+    ``graycode``: the ``fast-4step`` chain with ``unwrap.gray_code`` (the period
+    index from Gray-code stripes, as ``graycode-4step`` captures).
+
     ``thesis-session``: a whole session in one graph: ``session.views`` runs
     ``thesis-sculpture`` on every turntable view (the clouds keep their view,
     angle and prior pose), then registration, Poisson meshing and the
@@ -1266,8 +1292,9 @@ def builtin_graphs() -> dict[str, Graph]:
 
     Examples
     --------
-    >>> sorted(builtin_graphs())
-    ['fast-4step', 'fft-single', 'heterodyne', 'phase-only', 'thesis-sculpture', 'thesis-session']
+    >>> sorted(builtin_graphs())  # doctest: +NORMALIZE_WHITESPACE
+    ['fast-4step', 'fft-single', 'graycode', 'heterodyne', 'phase-only', 'thesis-sculpture',
+     'thesis-session']
     """
     graphs = {
         "thesis-sculpture": _triangulation_chain({}, {}),
@@ -1278,7 +1305,11 @@ def builtin_graphs() -> dict[str, Graph]:
         # close periods (e.g. 64, 58, 53 fringes): beats instead of a single-fringe level
         "heterodyne": _triangulation_chain({"min_modulation": 2 * DEFAULT_MIN_MODULATION},
                                            {"max_angle_deg": 70.0}, unwrap="unwrap.heterodyne"),
+        # the period index from Gray-code stripes (graycode-4step): 4 steps, as fast-4step
+        "graycode": _triangulation_chain({"min_modulation": 2 * DEFAULT_MIN_MODULATION},
+                                         {"max_angle_deg": 70.0}, unwrap="unwrap.gray_code"),
     }
+    graphs["graycode"].connect("gamma.frames", "unwrap.frames")
     g = Graph(registry=_registry())
     # Subtract the wrapped phases first and unwrap the difference once: unwrapping the
     # object and the reference separately would leave an arbitrary 2 pi k between them.
@@ -1331,6 +1362,31 @@ def builtin_graphs() -> dict[str, Graph]:
     g.add_output("model.path")
     graphs["thesis-session"] = g
     return graphs
+
+
+def default_graph_name(manifest: Mapping) -> str:
+    """The built-in graph for a session, as ``fringescan process`` and the window choose it.
+
+    By the protocol: the FFT method reads one frame (``fft-single``); a heterodyne
+    protocol's close periods unwrap by their beats (``heterodyne``); Gray-code
+    stripes give the period index (``graycode``); any other phase-shift protocol
+    has a single-fringe level and unwraps temporally (``thesis-sculpture``).
+
+    Examples
+    --------
+    >>> default_graph_name({"protocol": {"method": "fft"}})
+    'fft-single'
+    >>> default_graph_name({"protocol": {"name": "graycode-4step", "gray_bits": 6}})
+    'graycode'
+    """
+    protocol = manifest.get("protocol", {}) or {}
+    if protocol.get("method", "phase-shift") == "fft":
+        return "fft-single"
+    if str(protocol.get("name", "")).startswith("heterodyne"):
+        return "heterodyne"  # close periods: beats, not a single-fringe level
+    if int(protocol.get("gray_bits") or 0) > 0:
+        return "graycode"
+    return "thesis-sculpture"
 
 
 def graphs_dir() -> Path:

@@ -109,7 +109,8 @@ def _view_graph(name: str, registry: Any) -> Graph:
     path = graph_path(name) if not name.endswith(".json") else name
     if not os.path.isfile(path):
         raise ValueError(f"session.views: per-view graph {name!r} not found: give a built-in "
-                         "graph name (thesis-sculpture, fast-4step) or a graph JSON file")
+                         "graph name (thesis-sculpture, fast-4step, heterodyne, graycode) or "
+                         "a graph JSON file")
     g = Graph.load(path, registry=registry)
     if not any(g.node_type(n) == "source.session_view" for n in g.node_ids):
         raise ValueError(f"session.views: per-view graph {name!r} has no source.session_view "
@@ -147,8 +148,9 @@ class SessionViewsProcessNode(Node):
         Param("views", "str", "", label="views",
               description="comma-separated view numbers, e.g. 0, 3, 5; empty: every view"),
         Param("view_graph", "str", "thesis-sculpture", label="per-view graph",
-              choices=("thesis-sculpture", "fast-4step"),
-              description="built-in graph name or graph JSON file run on each view"),
+              choices=("thesis-sculpture", "fast-4step", "heterodyne", "graycode"),
+              description="built-in graph name or graph JSON file run on each view "
+                          "(heterodyne and graycode for those protocols' sessions)"),
         Param("write", "bool", True, label="write results", affects_result=False,
               description="write each view's results/points.ply and quality into the "
                           "session, as `fringescan process` does"),

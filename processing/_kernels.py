@@ -32,13 +32,14 @@ def temporal_unwrap_kernel(maps, mask, ratios, d_cycles, inv_thr, cut_cycles,
                            out_phase, out_order, out_ambiguous):  # pragma: no cover - compiled
     """Hierarchical temporal unwrapping, see :func:`fringescan.processing.unwrap.unwrap_temporal`.
 
-    ``maps`` is a tuple of n (H, W) float64 C-contiguous wrapped phases (coarse
-    first); ``mask`` (H, W) bool; ``ratios`` (n-1,) period ratios; ``d_cycles``
+    ``maps`` is a tuple of at least n (H, W) float64 C-contiguous wrapped phases
+    (coarse first; entries after the n-th are padding, never read); ``mask`` (H, W)
+    bool; ``ratios`` (n-1,) period ratios; ``d_cycles``
     the shift of the coarsest map's cut (cycles); ``inv_thr`` (n-1,) inverse
     ambiguity thresholds (per cycle); ``cut_cycles`` the distance to the cut
     below which a pixel is flagged (0: no check). Writes the outputs in place.
     """
-    n = len(maps)
+    n = ratios.shape[0] + 1
     H, W = out_phase.shape
     for r in prange(H):
         c = np.empty(W)

@@ -124,6 +124,10 @@ def _as_map_list(wrapped_phases: np.ndarray | Sequence[np.ndarray]) -> list[np.n
     return maps
 
 
+#: The temporal kernel takes its maps as a tuple padded to a multiple of this length.
+_MAPS_PER_VARIANT = 16
+
+
 def unwrap_temporal(
     wrapped_phases: np.ndarray | Sequence[np.ndarray],
     periods_px: Sequence[float] | np.ndarray,
@@ -272,9 +276,13 @@ def unwrap_temporal(
     ambiguous = np.empty(shape, dtype=bool)
     from fringescan.processing._kernels import temporal_unwrap_kernel
 
-    temporal_unwrap_kernel(
-        tuple(np.ascontiguousarray(x, dtype=np.float64) for x in maps), m, ratios,
-        float(d_cycles), inv_thr, float(cut), out_phase, out_order, ambiguous)
+    # numba compiles the kernel once per tuple length, so the tuple is padded to a multiple
+    # of 16 maps (the kernel reads the first len(ratios) + 1): one compiled variant serves
+    # every protocol, and `python -m fringescan.processing.warm` compiles it before a scan
+    arrays = [np.ascontiguousarray(x, dtype=np.float64) for x in maps]
+    arrays += [arrays[0]] * (-len(arrays) % _MAPS_PER_VARIANT)
+    temporal_unwrap_kernel(tuple(arrays), m, ratios, float(d_cycles), inv_thr, float(cut),
+                           out_phase, out_order, ambiguous)
     return TemporalResult(out_phase, out_order, ambiguous)
 
 

@@ -41,3 +41,6 @@ if [ ! -f "$stamp" ] || [ setup.cfg -nt "$stamp" ] || [ pyproject.toml -nt "$sta
   touch "$stamp"
 fi
 .venv/bin/python -c "import fringescan.processing, open3d, cv2; print('setup: ok, open3d', open3d.__version__, 'opencv', cv2.__version__)"
+# the kernels compiled into numba's on-disk cache now, not inside the first scan (where the
+# compile holds the GIL and freezes the window); under a second once cached
+.venv/bin/python -m fringescan.processing.warm

@@ -18,7 +18,8 @@ phase_mod = pytest.importorskip("fringescan.processing.phase")
 unwrap_mod = pytest.importorskip("fringescan.processing.unwrap")
 geometry_mod = pytest.importorskip("fringescan.processing.geometry")
 
-GRAPH_NAMES = ("thesis-sculpture", "fast-4step", "fft-single", "phase-only")
+GRAPH_NAMES = ("thesis-sculpture", "fast-4step", "fft-single", "phase-only", "heterodyne",
+               "graycode", "thesis-session")
 
 # --- the synthetic rig ---------------------------------------------------------------
 # camera 64 x 48 (fx 80: half field tan 0.4 x 0.3) at the origin; projector 160 x 120
@@ -116,6 +117,11 @@ def test_shipped_graph_chains():
         g = graphs[n]
         assert [g.node_type(i) for i in g.topological_order()] == chain
     assert graphs["thesis-sculpture"].links == graphs["fast-4step"].links
+    g = graphs["graycode"]  # the same chain, the period index from the Gray-code frames
+    assert [g.node_type(i) for i in g.topological_order()] == [
+        "unwrap.gray_code" if t == "unwrap.temporal" else t for t in chain]
+    assert set(g.links) - set(graphs["fast-4step"].links) == {("gamma.frames", "unwrap.frames")}
+    assert g.params("phase") == graphs["fast-4step"].params("phase")
     assert (graphs["fast-4step"].params("phase")["min_modulation"]
             > graphs["thesis-sculpture"].params("phase")["min_modulation"])
     g = graphs["fft-single"]
@@ -372,3 +378,19 @@ def test_real_session_folder_and_recapture(tmp_path):
     assert cache.hits == 7  # nothing stale reused
     assert not np.array_equal(again["triangulate"]["points"]["points"],
                               out["triangulate"]["points"]["points"])
+
+
+def test_gray_code_node_takes_the_complementary_bit_from_the_session():
+    # v1-v2 files stored complementary=False, the old default, which was no choice: a
+    # complementary session (graycode-4step) needs True, so it now comes from the session
+    node = builtin.GrayCodeUnwrapNode
+    assert node.defaults()["complementary"] is None
+    assert "complementary" not in node.migrate({"complementary": False}, 2)
+    assert node.migrate({"complementary": True}, 2)["complementary"] is True
+    assert node.migrate({"complementary": False}, 3)["complementary"] is False
+    frames = {"gray": np.zeros((1, 4, 4)), "gray_axis": "x", "white": None, "black": None,
+              "complementary_gray": True}
+    ps = {"axis": "x", "background": np.ones((4, 4)), "wrapped": [np.zeros((4, 4))],
+          "periods_px": [32.0]}
+    with pytest.raises(ValueError, match="at least 2 Gray frames"):
+        node().run({"phase_set": ps, "frames": frames}, node.defaults(), RecordingProgress())

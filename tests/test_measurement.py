@@ -145,3 +145,24 @@ def test_single_frame_fft_reference_plane_dome(tmp_path):
     assert abs(rel) < 0.02
     assert rms_cap < 0.5
     assert rms_flat < 0.3
+
+
+@pytest.mark.parametrize("protocol", ["graycode-4step", "heterodyne-3f"])
+def test_gray_code_and_heterodyne_sessions_process_by_their_own_graph(tmp_path, protocol,
+                                                                     capsys):
+    """``fringescan process`` picks the graph the protocol needs (it processed a single-camera
+    ``graycode-4step`` session with the temporal graph, which refused it, exit 2), and the
+    100 mm sphere comes out within the 0.05 mm of the fast-4step test above: both take 4
+    steps, at a finest period of 32 px (fast-4step's) and 36 px, whose 12 % larger phase-to-
+    depth factor leaves a diameter fitted over ~10^5 points far inside that bound.
+    """
+    from fringescan.plugins.builtin import default_graph_name
+
+    out = scan_and_process(tmp_path, "sphere", protocol)
+    expected = {"graycode-4step": "graycode", "heterodyne-3f": "heterodyne"}[protocol]
+    assert default_graph_name(Session.open(out).manifest) == expected
+    assert f"with graph {expected}.json" in capsys.readouterr().out
+    sf = fit_sphere(xyz(cloud(out)))
+    print(f"\n{protocol}: sphere diameter {2 * sf.radius:.4f} mm "
+          f"(error {2 * sf.radius - 100:+.4f} mm), rms {sf.rms:.4f} mm")
+    assert abs(2 * sf.radius - 100.0) < 0.05
