@@ -163,6 +163,12 @@ def test_gray_code_and_heterodyne_sessions_process_by_their_own_graph(tmp_path, 
     assert default_graph_name(Session.open(out).manifest) == expected
     assert f"with graph {expected}.json" in capsys.readouterr().out
     sf = fit_sphere(xyz(cloud(out)))
+    # the window's Process (process_views) makes the same choice: it ran the temporal graph
+    # on heterodyne sessions, which refused them
+    from fringescan.app.session_panel import process_views
+
+    again = process_views(out)
+    assert again[0]["problem"] is None and again[0]["n_points"] == cloud(out)["x"].size
     print(f"\n{protocol}: sphere diameter {2 * sf.radius:.4f} mm "
           f"(error {2 * sf.radius - 100:+.4f} mm), rms {sf.rms:.4f} mm")
     assert abs(2 * sf.radius - 100.0) < 0.05
