@@ -169,6 +169,21 @@ def _default_graph_document() -> dict:
     return json.loads(graph_path("thesis-sculpture").read_text(encoding="utf-8"))
 
 
+def _import_session_modules() -> None:
+    """Import what opening a session needs, while the window idles after start-up.
+
+    The first ``SessionPanel.open_session`` (at the end of a capture, or File > Open)
+    imported these on the GUI thread: 50-85 ms of one event, the longest stall of the
+    first capture (``benchmarks/bench_gui_stall.py``, first run of each window).
+    """
+    import fringescan.plugins.builtin  # noqa: F401
+    import fringescan.processing.calibration_io  # noqa: F401
+    import fringescan.processing.gamma  # noqa: F401
+    import fringescan.processing.model  # noqa: F401
+    import fringescan.processing.session  # noqa: F401
+    import fringescan.processing.stereo  # noqa: F401
+
+
 class MainWindow(QMainWindow):
     """The application window; all views observe the same session and graph.
 
@@ -385,6 +400,7 @@ class MainWindow(QMainWindow):
             self._viewport_started = True
             # VTK loads after the window is on screen, so start-up stays fast.
             QTimer.singleShot(100, self.viewport.ensure_interactor)
+            QTimer.singleShot(1500, _import_session_modules)
 
     def closeEvent(self, event: Any) -> None:  # noqa: D102
         # The user's close (the window's close button) asks like File > Quit; a close

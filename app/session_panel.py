@@ -609,18 +609,9 @@ def build_session_model(session_path: str | os.PathLike, graph: Any = None, *,
     g.execute(progress=SubProgress(progress, 0.0, 0.8))
     paths = model_paths(session_path)
     reg = json.loads(paths["registration"].read_text(encoding="utf-8"))
+    # mesh.json holds the meshing parameters, as `fringescan mesh` records them (the
+    # meshing node hands them to session.save_model with the hole report)
     props = json.loads(paths["mesh_info"].read_text(encoding="utf-8"))
-    # the meshing parameters, as `fringescan mesh` records them (exports' provenance reads
-    # them); the mesh itself is unchanged, so its recorded hash stays true
-    used = {}
-    for n in g.node_ids:
-        if g.node_type(n) in ("mesh.poisson", "session.save_model"):
-            used.update(g.params(n))
-    if used and props.get("parameters") is None:
-        from fringescan.processing.session import atomic_write_text
-
-        props["parameters"] = used
-        atomic_write_text(paths["mesh_info"], json.dumps(props, indent=1, default=float))
     files = texture_session(session_path, progress=SubProgress(progress, 0.8, 1.0, "texture: "),
                             **dict(texture or {}))
     rescan = [int(v) for v, d in zip(reg["views"], reg["diagnostics"], strict=True)

@@ -444,6 +444,12 @@ class SaveModelNode(Node):
                     f"(more than {params['max_filled_share']:.0%}): the views do not cover the "
                     "object; scan more views (or raise max_filled_share for a deliberately "
                     "partial scan); nothing was written")
+        if mesh.info:  # parameters, edits and hole report of the meshing node
+            record = dict(mesh.info)
+            record["parameters"] = dict(record.get("parameters") or {}) | {
+                "colour_white": params["colour_white"],
+                "max_filled_share": params["max_filled_share"]}
+            props.update(record)
         props["units"] = "mm"
         props["colour_gain"] = gain
         props["mesh_sha256"] = hashlib.sha256(data).hexdigest()

@@ -127,6 +127,7 @@ class PoissonMeshNode(Node):
         reg = inputs["registration"]
         merged = [d["merged"] for d in reg.diagnostics]
         pts, nrm, _ = fuse_views(clouds, reg.poses, merged)
+        edit_info = None
         root = inputs["views"].get("session_path")
         if root:  # the session's edits (crop, lasso, plane cut), as `fringescan mesh` applies
             from fringescan.processing.cloud_edit import apply_edits, load_edits
@@ -137,6 +138,8 @@ class PoissonMeshNode(Node):
                 if keep.sum() < 100:
                     raise ValueError(f"the {len(edits)} edits of {root}/model/edits.json keep "
                                      f"{int(keep.sum())} of {len(pts)} points: nothing to mesh")
+                edit_info = {"edits": len(edits), "kept_points": int(keep.sum()),
+                             "fused_points": int(len(pts))}
                 pts, nrm = pts[keep], nrm[keep]
         check_cancelled(progress)
         mesh, _, report = poisson_mesh(pts, nrm, depth=params["depth"],
@@ -152,6 +155,12 @@ class PoissonMeshNode(Node):
             col = blend_vertex_colors(mesh.vertices, clouds, reg.poses, merged=merged,
                                       radius_mm=max(2.0 * (params["voxel_mm"] or 0.5), 1.0))
             mesh.vertex_colors = np.nan_to_num(col, nan=0.5)
+        from fringescan.processing.model import mesh_record
+
+        # what `fringescan mesh` writes into mesh.json, for session.save_model to write too
+        mesh.info = mesh_record(report, {k: params[k] for k in ("depth", "trim", "voxel_mm",
+                                                                 "smooth", "triangles")},
+                                edit_info)
         if progress is not None:
             progress.update(1.0, "mesh done")
         return {"mesh": mesh}

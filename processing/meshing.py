@@ -57,6 +57,9 @@ class Mesh:
     triangle_filled : (F,) bool or None
         True for triangles a hole filler made or whose centroid lies farther
         than the tolerance from every measured point.
+    info : dict or None
+        How the mesh was made (``model.mesh_record``: parameters, edits, hole
+        report), carried from a graph's meshing node to the node that saves it.
     """
 
     vertices: np.ndarray
@@ -66,6 +69,7 @@ class Mesh:
     vertex_distance_mm: np.ndarray | None = None
     vertex_filled: np.ndarray | None = None
     triangle_filled: np.ndarray | None = None
+    info: dict | None = None
 
     def __post_init__(self) -> None:
         self.vertices = np.asarray(self.vertices, dtype=np.float64)

@@ -22,6 +22,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -35,6 +36,41 @@ __all__ = ["MODEL_DIR", "STEP_DEFAULT_TRIANGLES", "TEXTURED_MESH", "build_model"
 
 MODEL_DIR = "model"
 TEXTURED_MESH = "textured/mesh.obj"
+
+
+def mesh_record(report: Mapping[str, Any], parameters: dict, edit_info: dict | None) -> dict:
+    """How a fused mesh was made, as ``mesh.json`` records it (``fringescan mesh`` and the
+    graph's ``mesh.poisson`` + ``session.save_model`` alike).
+
+    Parameters
+    ----------
+    report : mapping
+        :func:`~fringescan.processing.meshing.poisson_mesh`'s report (``tolerance_mm``,
+        ``holes_filled``, ``open_holes``, ``inner_shells_removed``).
+    parameters : dict
+        The meshing parameters (depth, trim, voxel_mm, smooth, triangles).
+    edit_info : dict or None
+        ``{"edits", "kept_points", "fused_points"}`` when the session's edits applied.
+
+    Returns
+    -------
+    dict
+        ``parameters``, ``edits``, the hole report, ``units``, ``frame`` and
+        ``watertight_check`` entries.
+    """
+    return {
+        "parameters": dict(parameters),
+        "edits": edit_info,
+        "measured_tolerance_mm": report["tolerance_mm"],
+        "holes_filled_triangles": report["holes_filled"],
+        "open_holes": report["open_holes"],
+        "inner_shells_removed": report["inner_shells_removed"],
+        "units": "mm",
+        "frame": "registration frame (view 0's camera frame); exports default to the "
+                 "object frame",
+        "watertight_check": ("every edge shared by exactly two triangles after merging "
+                             "vertices within 1e-8 mm (as trimesh's is_watertight)"),
+    }
 
 
 def model_paths(session_path: str | os.PathLike) -> dict[str, Path]:
@@ -274,22 +310,12 @@ def mesh_session(session_path: str | os.PathLike, *, depth: int = 8, trim: float
     paths = model_paths(session_path)
     data = ply_bytes(mesh)
     props = mesh_properties(mesh)
-    props["parameters"] = {"depth": depth, "trim": trim, "voxel_mm": voxel_mm,
-                           "smooth": smooth, "triangles": triangles,
-                           "colour_white": colour_white,
-                           "max_filled_share": max_filled_share}
+    record = mesh_record(report, {"depth": depth, "trim": trim, "voxel_mm": voxel_mm,
+                                  "smooth": smooth, "triangles": triangles}, edit_info)
+    record["parameters"].update(colour_white=colour_white, max_filled_share=max_filled_share)
+    props.update(record)
     props["colour_gain"] = gain
-    props["edits"] = edit_info
     props.update(filled_report(mesh))
-    props["measured_tolerance_mm"] = report["tolerance_mm"]
-    props["holes_filled_triangles"] = report["holes_filled"]
-    props["open_holes"] = report["open_holes"]
-    props["inner_shells_removed"] = report["inner_shells_removed"]
-    props["units"] = "mm"
-    props["frame"] = "registration frame (view 0's camera frame); exports default to the " \
-        "object frame"
-    props["watertight_check"] = ("every edge shared by exactly two triangles after merging "
-                                 "vertices within 1e-8 mm (as trimesh's is_watertight)")
     if props["filled_share"] > max_filled_share:
         raise ValueError(
             f"{props['filled_share']:.0%} of the mesh surface ({props['filled_area_mm2']:.0f} "

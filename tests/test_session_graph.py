@@ -120,6 +120,23 @@ def test_thesis_session_run_gives_the_panels_model(captured, tmp_path, with_sess
             (tmp_path / name / "model" / "mesh.ply").read_bytes(),
             (by_cli / "model" / "mesh.ply").read_bytes())
         assert ok, f"{name}: meshes differ: {max_mm} mm, {moved:.4%} of vertices moved"
+    # mesh.json: the graph's session.save_model records what `fringescan mesh` records (it
+    # wrote no parameters, edits or hole report); only its "graph" entry says who wrote it
+    infos = {d.name: json.loads((d / "model" / "mesh.json").read_text())
+             for d in (by_cli, by_graph, by_parts)}
+    for name in ("graph", "parts"):
+        assert set(infos[name]) - {"graph"} == set(infos["cli"]), name
+        assert infos[name]["parameters"] == infos["cli"]["parameters"], name
+        assert infos[name]["edits"] == infos["cli"]["edits"], name
+        # figures of the mesh: the meshes differ by the few vertices mesh_matches allows (the
+        # poses by ~3e-11 mm), which can add or drop a filled hole triangle (150 against 149
+        # seen) or flip a triangle at the measured tolerance: within 5 %, not equal
+        for key in ("measured_tolerance_mm", "filled_share", "holes_filled_triangles",
+                    "open_holes", "inner_shells_removed"):
+            a, b = infos[name][key], infos["cli"][key]
+            if isinstance(b, list):  # the open holes: one entry each
+                a, b = len(a), len(b)
+            assert abs(a - b) <= 0.05 * abs(b), (name, key, a, b)
     # the per-view results are those `process` writes, bit for bit (same graph, same frames)
     for v in (0, 1):
         a = (by_cli / f"view_{v:03d}" / "results" / "points.ply").read_bytes()
