@@ -532,8 +532,9 @@ def build_parser() -> argparse.ArgumentParser:
                                    "modulation) beside each view's frames.")
     p.add_argument("session", help="session folder")
     p.add_argument("--graph", default=None,
-                   help="built-in graph name or JSON file (default: thesis-sculpture, or "
-                        "fft-single for single-frame sessions)")
+                   help="built-in graph name or JSON file (default: by the session's protocol: "
+                        "fft-single for single-frame, heterodyne for heterodyne-3f, graycode "
+                        "for Gray-code protocols, else thesis-sculpture)")
     p.add_argument("--views", default=None, help="comma-separated view indices (default: all)")
     p.add_argument("--set", action="append", metavar="NODE.PARAM=VALUE",
                    help="override a graph parameter, e.g. height.L=1100 (mm); repeatable; "

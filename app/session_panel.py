@@ -58,7 +58,6 @@ __all__ = [
     "ViewRing",
     "build_session_model",
     "capture_views",
-    "default_graph_name",
     "frame_rate_text",
     "frame_range_text",
     "process_views",
@@ -154,13 +153,6 @@ def frame_rate_text(bit_depth: int) -> str:
     t = projector_timing(int(bit_depth))
     return (f"{t.gray_levels} gray levels: {t.frame_rate_fps:g} fps, "
             f"{t.exposure_ms:g} ms per frame (Table 4.1)")
-
-
-def default_graph_name(manifest: Mapping) -> str:
-    """The built-in graph for a session: :func:`fringescan.plugins.builtin.default_graph_name`."""
-    from fringescan.plugins.builtin import default_graph_name as choose
-
-    return choose(manifest)
 
 
 def view_states(session_path: str | os.PathLike, session: Any = None) -> dict[int, str]:
@@ -477,6 +469,8 @@ def process_views(session_path: str | os.PathLike, views: list[int] | None = Non
     if is_two_camera_manifest(session.manifest):
         return _process_two_camera_views(session_path, views, progress, on_view)
     if graph is None:
+        from fringescan.plugins.builtin import default_graph_name
+
         name = default_graph_name(session.manifest)
         if name == "thesis-sculpture":
             from fringescan.plugins.session_nodes import load_session_graph, view_graph_of

@@ -1111,7 +1111,7 @@ def _textured_model(arrays: Mapping[str, np.ndarray], image: np.ndarray) -> dict
     # the textured actor holds the measured triangles only, and the filled ones are a
     # separate opaque actor: each triangle is drawn once, with no translucent pass (with
     # llvmpipe a translucent overlay drawn over the whole textured model made a 40k-triangle
-    # frame 38-46 ms, the split one 25 ms: bench_viewport.py's "mesh+filled" scenes). The
+    # frame 31 ms, the split one 21 ms: bench_viewport.py's "filled cap" rows). The
     # measured part keeps every vertex, so its bounds are the whole model's.
     shown = tri[~filled]
     mesh = pv.PolyData(verts, np.hstack([np.full((len(shown), 1), 3), shown]).ravel())
